@@ -1,0 +1,3 @@
+from evloc_jax.cli import main
+
+raise SystemExit(main())
