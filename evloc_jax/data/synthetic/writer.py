@@ -1,0 +1,132 @@
+"""Deterministic writers for the M3ED layout (SPEC 13): HDF5 event streams, poses, binary PCD.
+
+Every dataset is created with fixed settings (lzf, fixed chunk sizes, ``track_times=False``) and
+the file with a fixed ``libver``, so the same content gives byte-identical files.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from evloc_jax.data.synthetic.events import EventBatch
+
+EVENT_CHUNK = 1 << 16
+LIBVER = ("earliest", "v110")
+
+
+def open_h5(path: Path) -> h5py.File:
+    return h5py.File(path, "w", libver=LIBVER)
+
+
+def put(group: h5py.Group, name: str, data, *, compress: bool = False) -> None:
+    """Write one fixed dataset (arrays chunked + lzf when ``compress``), without timestamps."""
+    if isinstance(data, str):
+        group.create_dataset(name, data=data, track_times=False)
+        return
+    data = np.asarray(data)
+    if compress and data.size:
+        chunks = (min(len(data), 1024),) + data.shape[1:]
+        group.create_dataset(name, data=data, chunks=chunks, compression="lzf", track_times=False)
+    else:
+        group.create_dataset(name, data=data, track_times=False)
+
+
+def write_calib(group: h5py.Group, intrinsics, width: int, height: int, T_to_left: np.ndarray) -> None:
+    """M3ED camera calib group: pinhole + radtan with zero distortion (the simulator has none)."""
+    put(group, "intrinsics", np.asarray(intrinsics, np.float64))
+    put(group, "distortion_model", "radtan")
+    put(group, "distortion_coeffs", np.zeros(4, np.float64))
+    put(group, "resolution", np.array([width, height], np.int64))
+    put(group, "T_to_prophesee_left", np.asarray(T_to_left, np.float64))
+    put(group, "camera_model", "pinhole")
+
+
+class FirstIndex:
+    """Streaming ``searchsorted(all_t, queries, 'left')`` for events arriving in sorted batches.
+
+    queries: sorted int64 times (us). Call ``add(batch_t, covered_until)`` after each batch, where
+    every later event has t > covered_until; ``result()`` gives (len(queries),) uint64.
+    """
+
+    def __init__(self, queries: np.ndarray):
+        self.q = np.asarray(queries, np.int64)
+        self.out = np.zeros(len(self.q), np.uint64)
+        self.j = 0
+        self.count = 0
+
+    def add(self, t: np.ndarray, covered_until: int) -> None:
+        stop = int(np.searchsorted(self.q, covered_until, side="right"))
+        if stop > self.j:
+            self.out[self.j : stop] = self.count + np.searchsorted(t, self.q[self.j : stop], side="left")
+            self.j = stop
+        self.count += len(t)
+
+    def result(self) -> np.ndarray:
+        self.out[self.j :] = self.count
+        self.j = len(self.q)
+        return self.out
+
+
+class EventWriter:
+    """Append sorted event batches to /prophesee/<cam>/{x,y,t,p} and index them.
+
+    duration_us: sequence length; ms_map_idx gets ``duration_us // 1000 + 1`` entries (entry k =
+    index of the first event with t >= k ms). ``extra_queries`` (sorted us) are indexed the same way.
+    """
+
+    def __init__(self, group: h5py.Group, duration_us: int, extra_queries: np.ndarray | None = None):
+        self.group = group
+        self.sets = {}
+        for name, dtype in (("x", np.uint16), ("y", np.uint16), ("t", np.int64), ("p", np.int8)):
+            self.sets[name] = group.create_dataset(
+                name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(EVENT_CHUNK,),
+                compression="lzf", track_times=False)
+        self.ms = FirstIndex(np.arange(duration_us // 1000 + 1, dtype=np.int64) * 1000)
+        self.extra = FirstIndex(np.zeros(0) if extra_queries is None else extra_queries)
+        self.n = 0
+        self.last_t = -1
+
+    def append(self, batch: EventBatch, covered_until: int) -> None:
+        if len(batch):
+            if batch.t[0] < self.last_t or np.any(np.diff(batch.t) < 0):
+                raise ValueError("EventWriter.append: events are not sorted by time")
+            n1 = self.n + len(batch)
+            for name in ("x", "y", "t", "p"):
+                ds = self.sets[name]
+                ds.resize((n1,))
+                ds[self.n : n1] = getattr(batch, name)
+            self.n = n1
+            self.last_t = int(batch.t[-1])
+        self.ms.add(batch.t, covered_until)
+        self.extra.add(batch.t, covered_until)
+
+    def finish(self) -> np.ndarray:
+        """Write ms_map_idx; return the index of the extra queries (uint64)."""
+        put(self.group, "ms_map_idx", self.ms.result(), compress=True)
+        return self.extra.result()
+
+
+def write_pcd(path: Path, points: np.ndarray) -> None:
+    """Binary PCD v0.7 with FIELDS x y z (float32, little-endian), one row per point."""
+    pts = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 3))
+    n = len(pts)
+    header = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\n"
+        f"TYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\n"
+        "DATA binary\n"
+    )
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(pts.tobytes())
+
+
+def read_pcd_xyz(path: Path) -> np.ndarray:
+    """Read back a binary x y z float32 PCD written by ``write_pcd`` (for tests and previews)."""
+    raw = Path(path).read_bytes()
+    end = raw.index(b"DATA binary\n") + len(b"DATA binary\n")
+    header = raw[:end].decode("ascii")
+    n = int(next(line.split()[1] for line in header.splitlines() if line.startswith("POINTS")))
+    return np.frombuffer(raw[end:], dtype="<f4").reshape(n, 3)
