@@ -42,7 +42,7 @@ class SimulationConfig:
     supersample: int = 2
     psf_sigma_px: float = 0.7
     max_log_step: float = 1.0
-    min_render_dt_us: int = 20
+    min_render_dt_us: int = 100
     max_render_dt_us: int = 10_000
     speed: float = 1.0
     orbit_radius: float | None = None

@@ -98,7 +98,15 @@ def _render_fn(world: World, config: SimulationConfig, T_off: np.ndarray):
 def simulate_camera(world: World, config: SimulationConfig, T_off: np.ndarray, rng: np.random.Generator,
                     sink: Callable, progress: Callable[[float], None] | None = None) -> dict:
     """Adaptive render loop of one camera (T_W_cam = T_W_C @ T_off); ``sink(batch, t_us)`` gets
-    each interval's events. Returns render statistics."""
+    each interval's events.
+
+    Renders are placed so that no pixel's log intensity changes by more than
+    ``max_log_step * contrast`` between two renders; an interval that changes more is split, down
+    to ``min_render_dt_us``. Intervals still above the step at that floor come from sub-sample
+    discontinuities (an edge crossing a sub-sample point flips it at once); their crossings are
+    interpolated linearly like all others. Returns statistics: renders, rejected renders, accepted
+    intervals, floor_intervals, and max_log_change over the intervals above the floor.
+    """
     render = _render_fn(world, config, T_off)
     cam = EventCamera(config.height, config.width, contrast=config.contrast,
                       contrast_sigma=config.contrast_sigma, refractory_us=config.refractory_us,
@@ -109,7 +117,7 @@ def simulate_camera(world: World, config: SimulationConfig, T_off: np.ndarray, r
     lo, hi = config.min_render_dt_us, config.max_render_dt_us
     t, L_prev = 0, render(0)
     cam.reset(L_prev)
-    dt, n_render, n_reject, max_change = min(1000, hi), 1, 0, 0.0
+    dt, n_render, n_reject, n_floor, n_accept, max_change = min(1000, hi), 1, 0, 0, 0, 0.0
     while t < end:
         t_next = min(t + dt, end)
         L_next = render(t_next)
@@ -123,10 +131,15 @@ def simulate_camera(world: World, config: SimulationConfig, T_off: np.ndarray, r
         sink(cam.step(L_prev, L_next, t, t_next), t_next)
         if progress is not None:
             progress((t_next - t) * 1e-6)
-        max_change = max(max_change, change)
+        n_accept += 1
+        if change > step:  # at the floor: an edge jumped across a sub-sample point
+            n_floor += 1
+        else:
+            max_change = max(max_change, change)
         t, L_prev = t_next, L_next
         dt = int(np.clip(dt * min(scale, 2.0), lo, hi))
-    return {"renders": n_render, "rejected": n_reject, "max_log_change": max_change}
+    return {"renders": n_render, "rejected": n_reject, "intervals": n_accept,
+            "floor_intervals": n_floor, "max_log_change": max_change}
 
 
 def _check_name(name: str) -> None:
