@@ -21,6 +21,7 @@ class SimulationConfig:
     (down to ``min_render_dt_us``; beyond that the crossings are still interpolated exactly).
     Flight: an orbit of radius ``orbit_radius`` (None: 0.6 x the room's smaller half-width) at
     ``speed`` m/s, looking at the middle of the room, with extra rotation wobble ``wobble_deg``.
+    ``texture_contrast`` in [0, 1] scales the contrast of the face textures (0: plain faces).
     Map: points every ``map_spacing`` m on all surfaces, Gaussian noise ``map_noise`` m along the
     surface normal, ``map_holes`` empty discs of 0.3-0.8 m radius, a fraction ``map_outliers`` of
     points scattered in the room. Ground truth: labelled poses = rendering poses times a random
@@ -50,6 +51,7 @@ class SimulationConfig:
     room_size: tuple[float, float, float] | None = None
     n_objects: int = 5
     n_panels: int = 4
+    texture_contrast: float = 1.0
     map_spacing: float = 0.07
     map_noise: float = 0.01
     map_holes: int = 0
@@ -95,6 +97,8 @@ class SimulationConfig:
         need(self.room_size is None or (len(self.room_size) == 3 and min(self.room_size) >= 2.0),
              f"room_size {self.room_size}", "give (x, y, z) metres, each >= 2")
         need(self.n_objects >= 0 and self.n_panels >= 0, "n_objects / n_panels negative", "use >= 0")
+        need(0 <= self.texture_contrast <= 1, f"texture_contrast {self.texture_contrast}",
+             "use a value in [0, 1] (0: plain faces)")
         need(self.map_spacing > 0, f"map density: map_spacing {self.map_spacing} m is not positive",
              "use e.g. 0.07 (points every 7 cm)")
         need(self.map_spacing >= 0.005, f"map_spacing {self.map_spacing} m is absurdly dense", "use >= 0.005")

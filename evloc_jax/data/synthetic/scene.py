@@ -55,8 +55,9 @@ def _yaw(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _texture(rng: np.random.Generator, kind: int | None = None) -> np.ndarray:
-    """Random texture parameters for one face (see ``render.texture_albedo``)."""
+def _texture(rng: np.random.Generator, kind: int | None = None, contrast: float = 1.0) -> np.ndarray:
+    """Random texture parameters for one face (see ``render.texture_albedo``); ``contrast`` in
+    [0, 1] scales the albedo differences within the face (0: a plain face)."""
     p = np.zeros(N_PARAMS)
     p[0] = rng.integers(0, 4) if kind is None else kind
     a0, a1 = rng.uniform(0.2, 0.45), rng.uniform(0.6, 0.95)
@@ -79,18 +80,22 @@ def _texture(rng: np.random.Generator, kind: int | None = None) -> np.ndarray:
         ],
         axis=1,
     )
+    rects[:, 4] = a0 + contrast * (rects[:, 4] - a0)
     p[6 + 3 * N_WAVES :] = rects.ravel()
+    p[2] = a0 + contrast * (a1 - a0)
     return p
 
 
 def make_scene(seed: int, room_size: tuple[float, float, float] | None = None,
-               n_objects: int = 5, n_panels: int = 4, keep_out_radius: float = 1.2) -> Scene:
+               n_objects: int = 5, n_panels: int = 4, keep_out_radius: float = 1.2,
+               texture_contrast: float = 1.0) -> Scene:
     """Build a random room from ``seed``.
 
     room_size: (length x, width y, height z) in metres, or None for a random 7-10 x 6-8 x 2.8-3.4 m
     room. n_objects solid boxes (0.3-1.2 m) stand wholly inside a disk of radius
     ``keep_out_radius`` around the room centre (the camera flies outside it); n_panels thin boards
-    hang on the walls.
+    hang on the walls. texture_contrast in [0, 1] scales the albedo contrast within each face (0:
+    plain faces, edges only where faces meet or occlude).
     """
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5CE7E]))
     if room_size is None:
@@ -106,9 +111,9 @@ def make_scene(seed: int, room_size: tuple[float, float, float] | None = None,
         tex.append(np.stack(faces))
 
     # the room: walls get any texture, the floor checkers or blobs, the ceiling plain-ish stripes
-    wall_faces = [_texture(rng) for _ in range(4)]
+    wall_faces = [_texture(rng, contrast=texture_contrast) for _ in range(4)]
     add(np.zeros(3), np.eye(3), room_half, True,
-        wall_faces + [_texture(rng, rng.choice([CHECKERS, BLOBS])), _texture(rng, STRIPES)])
+        wall_faces + [_texture(rng, rng.choice([CHECKERS, BLOBS]), texture_contrast), _texture(rng, STRIPES, texture_contrast)])
     floor_z = -room_half[2]
     for _ in range(n_objects):
         h = rng.uniform(0.15, 0.6, 3)
@@ -116,7 +121,7 @@ def make_scene(seed: int, room_size: tuple[float, float, float] | None = None,
         r_max = max(0.0, keep_out_radius - float(np.hypot(h[0], h[1])))  # whole box inside the disk
         r, a = r_max * np.sqrt(rng.uniform(0.0, 1.0)), rng.uniform(0, 2 * np.pi)
         c = np.array([r * np.cos(a), r * np.sin(a), floor_z + h[2] + rng.uniform(0.0, 0.4)])
-        add(c, _yaw(rng.uniform(0, np.pi)), h, False, [_texture(rng) for _ in range(6)])
+        add(c, _yaw(rng.uniform(0, np.pi)), h, False, [_texture(rng, contrast=texture_contrast) for _ in range(6)])
     for k in range(n_panels):
         wall = k % 4  # 0: -x wall, 1: +x, 2: -y, 3: +y
         axis, sign = (0, -1.0) if wall == 0 else (0, 1.0) if wall == 1 else (1, -1.0) if wall == 2 else (1, 1.0)
@@ -129,7 +134,7 @@ def make_scene(seed: int, room_size: tuple[float, float, float] | None = None,
         c[axis] = sign * (room_half[axis] - 0.03)
         c[other] = rng.uniform(-1, 1) * (room_half[other] - h[other] - 0.2)
         c[2] = rng.uniform(-0.3, 0.6)
-        add(c, np.eye(3), h, False, [_texture(rng, POSTERS) for _ in range(6)])
+        add(c, np.eye(3), h, False, [_texture(rng, POSTERS, texture_contrast) for _ in range(6)])
     return Scene(
         center=np.stack(centers), rotation=np.stack(rots), half=np.stack(halves),
         inside=np.asarray(inside), texture=np.stack(tex), room_half=room_half,

@@ -51,7 +51,7 @@ def build_world(config: SimulationConfig, seed: int) -> World:
     radius = default_orbit_radius(probe) if config.orbit_radius is None else config.orbit_radius
     keep_out = max(0.2, radius - 0.25 - 0.3 - 0.25)  # radial wobble, safety margin, right camera
     scene = make_scene(seed, config.room_size, n_objects=config.n_objects, n_panels=config.n_panels,
-                       keep_out_radius=keep_out)
+                       keep_out_radius=keep_out, texture_contrast=config.texture_contrast)
     flight = make_flight(seed, scene, speed=config.speed, orbit_radius=radius, wobble_deg=config.wobble_deg)
     T_Cl_Cr = right_to_left(config.baseline)
     check_flight(flight, scene, config.duration, [T_Cl_Cr] if config.right_camera else [])
