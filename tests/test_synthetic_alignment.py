@@ -48,6 +48,14 @@ def _depth_edges(X_C, intr, h, w, spacing):
     return edge
 
 
+def _rotation(axis, deg):
+    """Rodrigues rotation matrix (3, 3) about ``axis`` by ``deg`` degrees."""
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    a = np.deg2rad(deg)
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
 def _score(edge, ev_mask):
     """Fraction of edge pixels with an event pixel within 2 px."""
     near = ev_mask.copy()
@@ -80,11 +88,11 @@ def test_map_lines_up_with_events_and_not_when_rotated(aligned):
         edge = _depth_edges(X_C, CFG.intrinsics, h, w, CFG.map_spacing)
         assert edge.sum() > 30
         true_scores.append(_score(edge, mask))
-        a = np.deg2rad(5.0)  # the same map seen 5 deg off: yaw and pitch, both ways
-        c, sn = np.cos(a), np.sin(a)
-        for R in (np.array([[c, 0, sn], [0, 1, 0], [-sn, 0, c]]), np.array([[c, 0, -sn], [0, 1, 0], [sn, 0, c]]),
-                  np.array([[1, 0, 0], [0, c, -sn], [0, sn, c]]), np.array([[1, 0, 0], [0, c, sn], [0, -sn, c]])):
-            wrong_scores.append(_score(_depth_edges(X_C @ R.T, CFG.intrinsics, h, w, CFG.map_spacing), mask))
+        # the same map seen 5 deg off: yaw both ways, and yaw + pitch diagonals (a pure pitch
+        # slides this room's mostly vertical silhouettes along themselves)
+        for ax in ([0, 1, 0], [0, -1, 0], [1, 1, 0], [-1, -1, 0]):
+            wrong_scores.append(_score(_depth_edges(X_C @ _rotation(ax, 5.0).T, CFG.intrinsics, h, w,
+                                                    CFG.map_spacing), mask))
     true_scores, wrong_scores = np.array(true_scores), np.array(wrong_scores)
     print("alignment score at the labelled pose", true_scores, "at 5 deg off", wrong_scores)
     wrong_scores = wrong_scores.reshape(3, 4)

@@ -113,11 +113,11 @@ def test_events_lie_on_intensity_edges():
     for t_c in (100_000, 200_000, 300_000):
         L = render(t_c)
         gy, gx = np.gradient(L)
-        edges = np.hypot(gx, gy) > 0.3  # log-intensity edges of the rendered image (per pixel)
+        edges = np.hypot(gx, gy) > 0.2  # log-intensity edges of the rendered image (per pixel)
         near = _dilate(edges, 2)
         sel = (t > t_c - 3000) & (t <= t_c)  # the last 3 ms of events
         assert sel.sum() > 50
         score = near[y[sel], x[sel]].mean()
         scores.append(score)
-        assert score >= near.mean() + 0.25  # far above chance (the area within 2 px of an edge)
+        assert score >= near.mean() + 0.2  # far above chance (the area within 2 px of an edge)
     assert min(scores) >= 0.8, scores

@@ -41,7 +41,7 @@ class SimulationConfig:
     hot_pixels: int = 0
     hot_pixel_rate_hz: float = 200.0
     supersample: int = 2
-    psf_sigma_px: float = 0.7
+    psf_sigma_px: float = 1.0
     max_log_step: float = 1.0
     min_render_dt_us: int = 100
     max_render_dt_us: int = 10_000

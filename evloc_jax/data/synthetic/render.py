@@ -175,10 +175,12 @@ def _blur(img, sigma):
 
 @partial(jax.jit, static_argnames=("height", "width", "ss", "psf_sigma"))
 def _finish(intensity, *, height, width, ss, psf_sigma):
-    """Box-filter the ss x ss sub-samples, blur by the PSF, take the log: (H, W) float32."""
-    intensity = intensity.reshape(height, ss, width, ss).mean(axis=(1, 3))
+    """Blur the sub-samples by the PSF (at sub-sample resolution, so one sub-sample flipping as an
+    edge crosses it moves a pixel only a little), box-filter ss x ss, take the log: (H, W)."""
+    intensity = intensity.reshape(height * ss, width * ss)
     if psf_sigma > 0:
-        intensity = _blur(intensity, psf_sigma)
+        intensity = _blur(intensity, psf_sigma * ss)
+    intensity = intensity.reshape(height, ss, width, ss).mean(axis=(1, 3))
     return jnp.log(intensity + LOG_EPS)
 
 

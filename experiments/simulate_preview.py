@@ -1,0 +1,95 @@
+"""Preview a simulated sequence: event frame of a window next to the projected LiDAR map.
+
+Simulates one short sequence (or reads an existing one with --data/--pose/--pcd), takes the
+100 ms event window ending at a pose time, and writes a PNG with three panels: the event frame
+(red = positive, blue = negative polarity), the map projected at the labelled pose (plain-numpy
+z-buffer, colour = depth) and the two overlaid. Run:
+    python experiments/simulate_preview.py --out /tmp/preview --width 320 --height 240 --duration 0.5
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+
+def event_frame(x, y, p, h, w) -> np.ndarray:
+    """(H, W, 3) uint8 BGR: counts per polarity, red positive, blue negative, on white."""
+    pos = np.bincount(y[p == 1].astype(int) * w + x[p == 1], minlength=h * w).reshape(h, w)
+    neg = np.bincount(y[p == 0].astype(int) * w + x[p == 0], minlength=h * w).reshape(h, w)
+    img = np.full((h, w, 3), 255, np.uint8)
+    img[pos > 0] = (40, 40, 230)
+    img[neg > 0] = (230, 80, 40)
+    img[(pos > 0) & (neg > 0)] = (120, 40, 120)
+    return img
+
+
+def projected_depth(points_C, intr, h, w, max_depth=10.0) -> np.ndarray:
+    """(H, W) float depth of the nearest projected point (0 = empty), plain numpy."""
+    fx, fy, cx, cy = intr
+    X = points_C[points_C[:, 2] > 0.1]
+    u = np.rint(fx * X[:, 0] / X[:, 2] + cx).astype(int)
+    v = np.rint(fy * X[:, 1] / X[:, 2] + cy).astype(int)
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (X[:, 2] < max_depth)
+    depth = np.full(h * w, np.inf)
+    np.minimum.at(depth, v[ok] * w + u[ok], X[ok, 2])
+    depth[~np.isfinite(depth)] = 0
+    return depth.reshape(h, w)
+
+
+def depth_colour(depth, max_depth=10.0) -> np.ndarray:
+    img = cv2.applyColorMap(np.clip(255 - depth / max_depth * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_JET)
+    img[depth == 0] = 0
+    return img
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="preview_out", help="directory for the sequence and the PNGs")
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--duration", type=float, default=0.5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pose", type=int, nargs="*", default=None, help="pose indices (default: all but 0)")
+    args = ap.parse_args(argv)
+
+    from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
+    from evloc_jax.data.synthetic.writer import read_pcd_xyz
+
+    out = Path(args.out)
+    cfg = SimulationConfig(width=args.width, height=args.height, duration=args.duration, right_camera=False)
+    report: dict = {}
+    paths = simulate_sequence(out, f"preview_{args.seed}", cfg, args.seed, report=report)
+    print("simulated", paths.data, report)
+    with h5py.File(paths.data) as f, h5py.File(paths.pose_gt) as g:
+        ev = {k: f[f"prophesee/left/{k}"][()] for k in ("x", "y", "t", "p")}
+        T_C_L = f["ouster/calib/T_to_prophesee_left"][()]
+        intr = f["prophesee/left/calib/intrinsics"][()]
+        w, h = (int(v) for v in f["prophesee/left/calib/resolution"][()])
+        Ln, ts, idx = g["Ln_T_L0"][()], g["ts"][()], g["ts_map_prophesee_left"][()]
+    pts = read_pcd_xyz(paths.global_pcd).astype(np.float64)
+    for i in args.pose if args.pose else range(1, len(ts)):
+        start = int(np.searchsorted(ev["t"], ts[i] - 100_000, side="right"))  # window (t - 100 ms, t]
+        stop = int(np.searchsorted(ev["t"], ts[i], side="right"))
+        frame = event_frame(ev["x"][start:stop], ev["y"][start:stop], ev["p"][start:stop], h, w)
+        X_L = pts @ Ln[i][:3, :3].T + Ln[i][:3, 3]
+        crop = (X_L[:, 0] > -1) & (X_L[:, 0] < 10) & (X_L[:, 1] > -5) & (X_L[:, 1] < 5)  # SPEC 2
+        X_C = X_L[crop] @ T_C_L[:3, :3].T + T_C_L[:3, 3]
+        depth = projected_depth(X_C, intr, h, w)
+        dimg = depth_colour(depth)
+        overlay = frame.copy()
+        has = depth > 0
+        overlay[has] = (0.5 * overlay[has] + 0.5 * dimg[has]).astype(np.uint8)
+        png = out / f"preview_{args.seed}_pose{i:03d}.png"
+        cv2.imwrite(str(png), np.concatenate([frame, dimg, overlay], axis=1))
+        print(f"pose {i}: t = {ts[i]} us, {stop - start} events (index at pose {idx[i]}), "
+              f"{int(has.sum())} map pixels -> {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
