@@ -28,15 +28,22 @@ def event_frame(x, y, p, h, w) -> np.ndarray:
     return img
 
 
-def projected_depth(points_C, intr, h, w, max_depth=10.0) -> np.ndarray:
-    """(H, W) float depth of the nearest projected point (0 = empty), plain numpy."""
+def projected_depth(points_C, intr, h, w, spacing, max_depth=10.0) -> np.ndarray:
+    """(H, W) float depth of the nearest projected point (0 = empty), plain numpy. Each point is
+    splatted to a square of about its spacing on the image, so near surfaces look closed."""
     fx, fy, cx, cy = intr
-    X = points_C[points_C[:, 2] > 0.1]
-    u = np.rint(fx * X[:, 0] / X[:, 2] + cx).astype(int)
-    v = np.rint(fy * X[:, 1] / X[:, 2] + cy).astype(int)
-    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (X[:, 2] < max_depth)
+    X = points_C[(points_C[:, 2] > 0.1) & (points_C[:, 2] < max_depth)]
+    z = X[:, 2]
+    u = np.rint(fx * X[:, 0] / z + cx).astype(int)
+    v = np.rint(fy * X[:, 1] / z + cy).astype(int)
+    r_px = np.clip(np.rint(0.6 * spacing * fx / z), 0, 6).astype(int)
     depth = np.full(h * w, np.inf)
-    np.minimum.at(depth, v[ok] * w + u[ok], X[ok, 2])
+    for dy in range(-6, 7):
+        for dx in range(-6, 7):
+            m = r_px >= max(abs(dx), abs(dy))
+            uu, vv = u[m] + dx, v[m] + dy
+            ok = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+            np.minimum.at(depth, vv[ok] * w + uu[ok], z[m][ok])
     depth[~np.isfinite(depth)] = 0
     return depth.reshape(h, w)
 
@@ -55,6 +62,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=0.5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--pose", type=int, nargs="*", default=None, help="pose indices (default: all but 0)")
+    ap.add_argument("--reuse", action="store_true", help="reuse the sequence in --out if it exists")
     args = ap.parse_args(argv)
 
     from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
@@ -62,16 +70,20 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     cfg = SimulationConfig(width=args.width, height=args.height, duration=args.duration, right_camera=False)
-    report: dict = {}
-    paths = simulate_sequence(out, f"preview_{args.seed}", cfg, args.seed, report=report)
-    print("simulated", paths.data, report)
-    with h5py.File(paths.data) as f, h5py.File(paths.pose_gt) as g:
+    name = f"preview_{args.seed}"
+    paths = [out / f"{name}{s}" for s in ("_data.h5", "_pose_gt.h5", "_global.pcd")]
+    if not (args.reuse and all(p.exists() for p in paths)):
+        report: dict = {}
+        paths = simulate_sequence(out, name, cfg, args.seed, report=report)
+        print("simulated", paths[0], report)
+    data, pose_gt, pcd = paths
+    with h5py.File(data) as f, h5py.File(pose_gt) as g:
         ev = {k: f[f"prophesee/left/{k}"][()] for k in ("x", "y", "t", "p")}
         T_C_L = f["ouster/calib/T_to_prophesee_left"][()]
         intr = f["prophesee/left/calib/intrinsics"][()]
         w, h = (int(v) for v in f["prophesee/left/calib/resolution"][()])
         Ln, ts, idx = g["Ln_T_L0"][()], g["ts"][()], g["ts_map_prophesee_left"][()]
-    pts = read_pcd_xyz(paths.global_pcd).astype(np.float64)
+    pts = read_pcd_xyz(pcd).astype(np.float64)
     for i in args.pose if args.pose else range(1, len(ts)):
         start = int(np.searchsorted(ev["t"], ts[i] - 100_000, side="right"))  # window (t - 100 ms, t]
         stop = int(np.searchsorted(ev["t"], ts[i], side="right"))
@@ -79,7 +91,7 @@ def main(argv=None) -> int:
         X_L = pts @ Ln[i][:3, :3].T + Ln[i][:3, 3]
         crop = (X_L[:, 0] > -1) & (X_L[:, 0] < 10) & (X_L[:, 1] > -5) & (X_L[:, 1] < 5)  # SPEC 2
         X_C = X_L[crop] @ T_C_L[:3, :3].T + T_C_L[:3, 3]
-        depth = projected_depth(X_C, intr, h, w)
+        depth = projected_depth(X_C, intr, h, w, cfg.map_spacing)
         dimg = depth_colour(depth)
         overlay = frame.copy()
         has = depth > 0

@@ -49,7 +49,7 @@ def build_world(config: SimulationConfig, seed: int) -> World:
     """Scene, flight and rig of a sequence; raises ValueError if the flight leaves the room."""
     probe = make_scene(seed, config.room_size, n_objects=0, n_panels=0)  # same room draw as below
     radius = default_orbit_radius(probe) if config.orbit_radius is None else config.orbit_radius
-    keep_out = max(0.2, radius - 0.25 - 0.3 - 0.25)  # radial wobble, safety margin, right camera
+    keep_out = max(0.2, radius - 1.3)  # objects stay >= ~1 m from the orbit (wobble 0.25 m)
     scene = make_scene(seed, config.room_size, n_objects=config.n_objects, n_panels=config.n_panels,
                        keep_out_radius=keep_out, texture_contrast=config.texture_contrast)
     flight = make_flight(seed, scene, speed=config.speed, orbit_radius=radius, wobble_deg=config.wobble_deg)
