@@ -47,12 +47,12 @@ def run(args: argparse.Namespace) -> int:
     for s in seeds:  # every flight is checked before the first file is written
         build_world(config, s)
     n_cams = 2 if config.right_camera else 1
-    total = config.duration * n_cams * len(seeds)
-    with tqdm(total=round(total, 3), unit="sim-s", desc="simulate") as bar:
+    total_us = int(round(config.duration * 1e6)) * n_cams * len(seeds)  # integer steps: exact total
+    with tqdm(total=total_us, unit="sim-s", unit_scale=1e-6, desc="simulate") as bar:
         for k, s in enumerate(seeds):
             name = f"{args.prefix}_{k}"
             report: dict = {}
-            paths = simulate_sequence(args.out, name, config, s, progress=lambda ds: bar.update(ds),
+            paths = simulate_sequence(args.out, name, config, s, progress=lambda ds: bar.update(int(round(ds * 1e6))),
                                       report=report)
             counts = ", ".join(f"{cam} {r['events']} events / {r['renders']} renders" for cam, r in report.items())
             bar.write(f"{name}: {paths.data.name}, {paths.pose_gt.name}, {paths.global_pcd.name} ({counts})")
