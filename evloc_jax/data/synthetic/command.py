@@ -24,6 +24,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-outliers", type=float, default=0.0, help="fraction of outlier map points")
     parser.add_argument("--gt-offset-deg", type=float, default=0.0, help="max label rotation offset (deg)")
     parser.add_argument("--gt-offset-m", type=float, default=0.0, help="max label translation offset (m)")
+    parser.add_argument("--max-log-step", type=float, default=1.0,
+                        help="max per-pixel log change between renders, in contrast steps (default 1; "
+                             "larger is proportionally faster, crossings stay interpolated)")
+    parser.add_argument("--psf", type=float, default=1.0, help="lens blur sigma in pixels (default 1.0)")
     parser.add_argument("--no-right", action="store_true", help="simulate the left camera only")
     parser.add_argument("--no-grayscale", action="store_true", help="skip the /ovc grayscale frames")
 
@@ -42,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
         map_spacing=args.map_spacing, map_holes=args.map_holes, map_outliers=args.map_outliers,
         gt_offset_deg=args.gt_offset_deg, gt_offset_m=args.gt_offset_m,
         right_camera=not args.no_right, grayscale=not args.no_grayscale,
+        max_log_step=args.max_log_step, psf_sigma_px=args.psf,
     )
     seeds = [args.seed + k for k in range(args.sequences)]
     for s in seeds:  # every flight is checked before the first file is written

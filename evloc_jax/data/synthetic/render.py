@@ -1,9 +1,10 @@
 """Jitted ray caster: log intensity and depth images of a ``Scene`` from a pinhole camera.
 
 Pixel convention (OpenCV): the centre of pixel column ``i`` is at ``u = i``, so pixel ``i``
-integrates ``u`` in ``[i - 0.5, i + 0.5)``. Each pixel averages ``ss x ss`` sub-samples of linear
-intensity (supersampling, so edges are not jagged), optionally blurred by a Gaussian lens PSF
-(``psf_sigma`` px), before the log is taken: ``L = log(I + eps)``.
+integrates ``u`` in ``[i - 0.5, i + 0.5)``. The ``ss x ss`` sub-samples of linear intensity of
+each pixel (supersampling, so edges are not jagged) are blurred by a Gaussian lens PSF
+(``psf_sigma`` px, applied at sub-sample resolution) and averaged, then the log is taken:
+``L = log(I + eps)``.
 
 Shading: ``I = albedo * (ambient + (1 - ambient) * max(0, n . l))`` with a fixed light direction,
 so faces of different orientation differ in brightness (edges at box corners too).
