@@ -1,0 +1,27 @@
+"""Event count (SPEC 3): the number of events per pixel and polarity."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from evloc_jax.events._inputs import prepare
+
+
+@partial(jax.jit, static_argnames=("height", "width"))
+def _event_count(x, y, p, valid, *, height, width):
+    idx = (y * width + x) * 2 + jnp.where(p > 0, 0, 1)
+    flat = jnp.zeros((height * width * 2,), jnp.float32).at[idx].add(valid.astype(jnp.float32), mode="drop")
+    return flat.reshape(height, width, 2)
+
+
+def event_count(x, y, t, p, *, height, width, valid=None, t_start=None, t_origin=0.0):
+    """Event count (H, W, 2) float32: events per pixel and polarity (channel 0 = positive).
+
+    x, y: (N,) int column / row; t: (N,) us (unused; kept for the common signature); p: (N,) 0/1;
+    valid: (N,) bool, padding events (False) are not counted.
+    """
+    x, y, p, valid, _, _ = prepare(x, y, t, p, valid, t_start, t_origin)
+    return _event_count(x, y, p, valid, height=int(height), width=int(width))
