@@ -45,6 +45,8 @@ def tsts_relative(
     Channel 0 is the positive polarity (p = 1), channel 1 the negative one.
     """
     H, W, R, r = height, width, radius, denoise_radius
+    if t_rel.shape[0] == 0:  # an empty window: nothing fired
+        return jnp.zeros((H, W, 2), jnp.float32)
     P = max(R, r)
     K = 2 * P + 1
     start_abs = jnp.asarray(window_start_abs, jnp.float32)
@@ -107,7 +109,7 @@ def tsts_relative(
 
 def tsts(
     x, y, t, p, *, height, width, radius=6, alpha=15.0, denoise_radius=1, beta=0.7, t_start=None,
-    clip="release", timebase="absolute", valid=None, t_origin=0.0, unroll=1,
+    clip="release", timebase=None, valid=None, t_origin=0.0, unroll=1,
 ):
     """TSTS frame (H, W, 2) float32, raw: microseconds since the window start, before normalisation.
 
@@ -117,12 +119,19 @@ def tsts(
     output with ``t_origin=padded.t_origin``). ``t_start``: window start in the units of ``t``,
     default the first valid event. ``valid``: (N,) bool mask, padding events (False) change
     nothing. ``clip``: "release" (clip decays at absolute time zero, SPEC 3, default) or "window"
-    (clip at the window start: independent of the time origin). R = radius, r = denoise_radius.
+    (clip at the window start: independent of the time origin). ``timebase``: "absolute" (float32
+    arithmetic on absolute times, as the release: bit-equal to it) or "relative" (float32 times
+    relative to the window start: finer rounding); default "absolute" for clip="release" and
+    "relative" for clip="window". R = radius, r = denoise_radius.
     """
     if clip not in CLIPS:
         raise ValueError(f"tsts: clip must be one of {CLIPS}, got {clip!r}")
+    if timebase is None:  # the release's arithmetic for its clip; the origin-free one for "window"
+        timebase = "absolute" if clip == "release" else "relative"
     if timebase not in TIMEBASES:
         raise ValueError(f"tsts: timebase must be one of {TIMEBASES}, got {timebase!r}")
+    if not (0 < int(height) < 2**15 and 0 < int(width) < 2**15):
+        raise ValueError(f"tsts: height and width must be in 1..32767 (packed 15-bit coordinates), got {height}x{width}")
     if radius < 0 or denoise_radius < 0 or alpha <= 0:
         raise ValueError(f"tsts: need radius >= 0, denoise_radius >= 0, alpha > 0 (got {radius}, {denoise_radius}, {alpha})")
     x, y, p, valid, t_f, start_abs = prepare(x, y, t, p, valid, t_start, t_origin)
