@@ -13,7 +13,9 @@ from evloc_jax.events._inputs import prepare
 @partial(jax.jit, static_argnames=("height", "width"))
 def _event_count(x, y, p, valid, *, height, width):
     idx = (y * width + x) * 2 + jnp.where(p > 0, 0, 1)
-    flat = jnp.zeros((height * width * 2,), jnp.float32).at[idx].add(valid.astype(jnp.float32), mode="drop")
+    n_out = height * width * 2
+    idx = jnp.clip(idx, 0, n_out - 1)  # in bounds by construction: lets XLA skip its checks
+    flat = jnp.zeros((n_out,), jnp.float32).at[idx].add(valid.astype(jnp.float32), mode="promise_in_bounds")
     return flat.reshape(height, width, 2)
 
 

@@ -16,7 +16,9 @@ def _time_surface(x, y, t_rel, p, valid, *, height, width):
     c = jnp.where(p > 0, 0, 1)
     idx = (y * width + x) * 2 + c
     val = jnp.where(valid, t_rel, 0.0)
-    flat = jnp.zeros((height * width * 2,), jnp.float32).at[idx].max(val, mode="drop")
+    n_out = height * width * 2
+    idx = jnp.clip(idx, 0, n_out - 1)  # in bounds by construction: lets XLA skip its checks
+    flat = jnp.zeros((n_out,), jnp.float32).at[idx].max(val, mode="promise_in_bounds")
     return flat.reshape(height, width, 2)
 
 

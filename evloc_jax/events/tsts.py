@@ -17,11 +17,12 @@ keeps the carry to the state alone.
 
 from __future__ import annotations
 
-from functools import partial
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.custom_batching import custom_vmap
 
 from evloc_jax.events._inputs import prepare
 
@@ -29,10 +30,10 @@ CLIPS = ("release", "window")
 TIMEBASES = ("absolute", "relative")
 
 
-@partial(
-    jax.jit,
-    static_argnames=("height", "width", "radius", "alpha", "denoise_radius", "beta", "clip", "timebase", "unroll"),
-)
+_STATIC = ("height", "width", "radius", "alpha", "denoise_radius", "beta", "clip", "timebase", "unroll")
+
+
+@partial(jax.jit, static_argnames=_STATIC)
 def tsts_relative(
     x, y, t_rel, p, valid, window_start_abs, *, height, width, radius=6, alpha=15.0, denoise_radius=1,
     beta=0.7, clip="release", timebase="absolute", unroll=1,
@@ -41,9 +42,37 @@ def tsts_relative(
 
     x, y, p: (N,) int32 (column, row, polarity 0/1); t_rel: (N,) float32 us relative to the window
     start (sorted); valid: (N,) bool, False events change nothing; window_start_abs: () float32
-    absolute time of the window start (us since the recording start), used by clip="release".
-    Channel 0 is the positive polarity (p = 1), channel 1 the negative one.
+    absolute time of the window start (us since the recording start). ``timebase``: "absolute"
+    computes in float32 absolute times like the release (bit-equal to it), "relative" in float32
+    times relative to the window start (finer rounding). Channel 0 = positive polarity (p = 1).
+    Under jax.vmap the windows of the batch run one after the other (lax.map): a vmapped
+    dynamic_update_slice would become a scatter that rewrites the whole batched state.
     """
+    static = (height, width, radius, float(alpha), denoise_radius, float(beta), clip, timebase, unroll)
+    return _batched_core(static)(x, y, t_rel, p, valid, window_start_abs)
+
+
+@lru_cache(maxsize=None)
+def _batched_core(static):
+    kw = dict(zip(_STATIC, static))
+
+    @custom_vmap
+    def core(x, y, t_rel, p, valid, start_abs):
+        return _tsts_single(x, y, t_rel, p, valid, start_abs, **kw)
+
+    @core.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = tuple(a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, b in zip(args, in_batched))
+        return lax.map(lambda a: core(*a), args), True
+
+    return core
+
+
+def _tsts_single(
+    x, y, t_rel, p, valid, window_start_abs, *, height, width, radius, alpha, denoise_radius, beta, clip,
+    timebase, unroll,
+):
+    """One window, same arguments as tsts_relative."""
     H, W, R, r = height, width, radius, denoise_radius
     if t_rel.shape[0] == 0:  # an empty window: nothing fired
         return jnp.zeros((H, W, 2), jnp.float32)
@@ -101,7 +130,7 @@ def tsts_relative(
     frame = state[P : P + H, P : P + W, :]
     # 4./5. the latest event at each pixel decides; marked pixels are zeroed in both channels
     order = jnp.where(valid, jnp.arange(n, dtype=jnp.int32), -1)
-    last = jnp.full((H * W,), -1, jnp.int32).at[y * W + x].max(order, mode="drop")
+    last = jnp.full((H * W,), -1, jnp.int32).at[jnp.clip(y * W + x, 0, H * W - 1)].max(order, mode="promise_in_bounds")
     marked = jnp.where(last >= 0, remove[jnp.maximum(last, 0)], False).reshape(H, W)
     # 5. times relative to the window start; what decayed below it (or never fired) is 0
     return jnp.where(marked[..., None], 0.0, jnp.maximum(frame - offset, 0.0))

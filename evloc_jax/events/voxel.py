@@ -24,8 +24,9 @@ def _voxel_grid(x, y, t_rel, p, valid, *, height, width, bins):
         ok = (b >= 0) & (b <= bins - 1)
         idx.append(jnp.where(ok, base + b.astype(jnp.int32), 0))
         val.append(jnp.where(ok, pol * jnp.maximum(0.0, 1.0 - jnp.abs(b - tn)), 0.0))
-    flat = jnp.zeros((height * width * bins,), jnp.float32)
-    flat = flat.at[jnp.concatenate(idx)].add(jnp.concatenate(val), mode="drop")
+    n_out = height * width * bins
+    idx = jnp.clip(jnp.concatenate(idx), 0, n_out - 1)  # in bounds by construction: no checks in XLA
+    flat = jnp.zeros((n_out,), jnp.float32).at[idx].add(jnp.concatenate(val), mode="promise_in_bounds")
     return flat.reshape(height, width, bins)
 
 
