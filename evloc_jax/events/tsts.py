@@ -5,10 +5,13 @@ The reference implementation: a ``lax.scan`` over the events in time order. Per 
 dynamic_update_slice. The state is padded by P on every side so that no clipping logic sits in
 the hot loop; padding pixels stay at the floor value, so they are never active and never count.
 
-Times are float32 microseconds relative to the window start t0 (see events/_inputs.py). In these
-units the release's clip at absolute zero is a clip at ``-t0`` (``clip="release"``, default);
-``clip="window"`` clips at the window start itself, i.e. it is the release's algorithm with the
-time origin moved to t0, which makes the frame independent of where the recording started.
+Times reach the device as float32 microseconds relative to the window start t0 plus t0 itself
+(see events/_inputs.py). ``timebase="absolute"`` (default with ``clip="release"``) rebuilds
+float32 absolute times and does the release's arithmetic, rounding included (bit-equal to the
+release's fixture); ``timebase="relative"`` computes relative to t0 (finer rounding), where the
+release's clip at absolute zero is a clip at ``-t0``. ``clip="window"`` clips at the window start
+itself: the release's algorithm with the time origin moved to t0 (origin-free; it defaults to the
+relative timebase, so nothing depends on the origin).
 
 The removal marks (step 4) are not carried: the scan emits each event's decision, and after the
 scan every pixel takes the decision of its latest event (a scatter-max of event indices), which
