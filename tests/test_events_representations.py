@@ -136,7 +136,7 @@ def test_registry_names_channels_and_errors():
 
 def test_event_frame_rejects_bad_windows():
     x, y, t, p = _events()
-    with pytest.raises(ValueError, match="1 event lie outside"):
+    with pytest.raises(ValueError, match="1 event lies outside"):
         event_frame("ts", np.r_[x[:-1], W], y, t, p, H, W)
     with pytest.raises(ValueError, match="not sorted"):
         event_frame("ts", x, y, t[::-1].copy(), p, H, W)

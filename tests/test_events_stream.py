@@ -53,7 +53,7 @@ def test_bad_input_names_the_problem_and_count(break_it, words):
 
 def test_mvsec_rejects_m3ed_polarity():
     ev = np.array([[3.0, 4.0, 1.0, 0.0], [5.0, 6.0, 2.0, 1.0]])
-    with pytest.raises(ValueError, match="1 event have a polarity other than -1 or"):
+    with pytest.raises(ValueError, match="1 event has a polarity other than -1 or"):
         EventStream.from_mvsec(ev, height=260, width=346)
 
 

@@ -17,6 +17,9 @@ from evloc_jax.events.windows import window_bounds
 
 
 def _count_msg(n: int, what: str) -> str:
+    """'1 event lies outside' / '3 events lie outside' (what is given in the plural form)."""
+    if n == 1:
+        what = what.replace("have ", "has ", 1).replace("lie ", "lies ", 1)
     return f"{n} event{'s' if n != 1 else ''} {what}"
 
 
