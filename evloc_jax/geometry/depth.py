@@ -1,0 +1,187 @@
+"""Sparse depth map from LiDAR points: z-buffer and screen-space occlusion filter (SPEC 4).
+
+All functions are jitted jnp, one sample at a time, and vmap over a batch (points, valid and the
+intrinsics' fields batched; height and width static). Depths are z in metres; 0 marks an empty
+pixel, and index maps use -1 for empty.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evloc_jax.geometry.camera import Intrinsics, check_intrinsics
+from evloc_jax.geometry.se3 import is_concrete
+
+
+def check_points(points, valid, name: str = "points") -> None:
+    """Raise ValueError for a malformed point set (shape, N = 0, NaN/inf in a valid point).
+
+    Shapes are checked always; values only on concrete arrays (skipped under jit/vmap).
+    """
+    shape = np.shape(points)
+    if len(shape) != 2 or shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3) (camera frame, metres), got {shape}")
+    if shape[0] == 0:
+        raise ValueError(f"{name} is empty (N = 0); pad the map to a bucket size with valid=False")
+    if np.shape(valid) != shape[:1]:
+        raise ValueError(f"valid must have shape ({shape[0]},) to match {name}, got {np.shape(valid)}")
+    if is_concrete(points, valid):
+        p = np.asarray(points)
+        bad = ~np.all(np.isfinite(p), axis=1) & np.asarray(valid, dtype=bool)
+        if bad.any():
+            raise ValueError(
+                f"{name} has {int(bad.sum())} valid point(s) with NaN or inf (first at row "
+                f"{int(np.argmax(bad))}); drop them or mark them valid=False"
+            )
+
+
+def _check_size(height, width) -> None:
+    if not (isinstance(height, (int, np.integer)) and isinstance(width, (int, np.integer))):
+        raise ValueError(f"height and width must be Python ints (static), got {height!r}, {width!r}")
+    if height <= 0 or width <= 0:
+        raise ValueError(f"height and width must be > 0, got {height} x {width}")
+
+
+def pixel_indices(points, valid, intr: Intrinsics, height: int, width: int):
+    """Integer pixels of points ``(N, 3)`` under SPEC 4's rules (jnp, traceable).
+
+    Returns (flat ``(N,)`` int32 = row * W + col, or H*W for a point out of view; inside ``(N,)``
+    bool: valid, z > 0, 0.1 <= u < W, 0.1 <= v < H; z ``(N,)``; uv ``(N, 2)`` float pixels).
+    """
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    front = valid & (z > 0)  # NaN compares False
+    zs = jnp.where(front, z, 1.0)
+    u = intr.fx * jnp.where(front, x, 0.0) / zs + intr.cx
+    v = intr.fy * jnp.where(front, y, 0.0) / zs + intr.cy
+    inside = front & (u >= 0.1) & (u < width) & (v >= 0.1) & (v < height)
+    col = jnp.where(inside, u, 0.0).astype(jnp.int32)  # truncation (u > 0)
+    row = jnp.where(inside, v, 0.0).astype(jnp.int32)
+    flat = jnp.where(inside, row * width + col, height * width)
+    return flat, inside, zs, jnp.stack([u, v], axis=-1)
+
+
+@partial(jax.jit, static_argnames=("height", "width"))
+def _depth_map(points, valid, intr, height, width):
+    n, hw = points.shape[0], height * width
+    flat, inside, z, _ = pixel_indices(points, valid, intr, height, width)
+    z = jnp.where(inside, z, jnp.inf)
+    # Z-buffer: scatter-min of z per pixel (slot hw collects the points out of view) ...
+    zbuf = jnp.full((hw + 1,), jnp.inf, z.dtype).at[flat].min(z, mode="promise_in_bounds")
+    # ... then the winner's index: the smallest point index whose z equals the pixel minimum.
+    wins = inside & (z == zbuf[flat])
+    cand = jnp.where(wins, jnp.arange(n, dtype=jnp.int32), n)
+    idx = jnp.full((hw + 1,), n, jnp.int32).at[flat].min(cand, mode="promise_in_bounds")
+    depth = jnp.where(jnp.isinf(zbuf[:hw]), 0.0, zbuf[:hw]).astype(jnp.float32)
+    index = jnp.where(idx[:hw] == n, -1, idx[:hw])
+    return depth.reshape(height, width), index.reshape(height, width)
+
+
+def depth_map(points, valid, intr: Intrinsics, height: int, width: int):
+    """Z-buffer of points ``(N, 3)`` (camera frame, metres) with ``valid (N,)`` bool.
+
+    Returns (depth ``(H, W)`` float32 metres, 0 = empty; index ``(H, W)`` int32 of the winning
+    point, -1 = empty). A point is drawn when valid, z > 0 and its projection satisfies
+    0.1 <= u < W, 0.1 <= v < H; its pixel is (trunc(v), trunc(u)); the nearest z wins, ties go to
+    the smallest index. A view with no point in front of the camera gives an empty map.
+    """
+    check_points(points, valid)
+    check_intrinsics(intr)
+    _check_size(height, width)
+    return _depth_map(jnp.asarray(points), jnp.asarray(valid, bool), intr, height, width)
+
+
+def _quadrants(dy: int, dx: int):
+    # The four quadrants of SPEC 4 include the centre row and column.
+    return [q for q, (sy, sx) in enumerate(((-1, -1), (1, -1), (-1, 1), (1, 1)))
+            if dy * sy >= 0 and dx * sx >= 0]
+
+
+@partial(jax.jit, static_argnames=("kernel",))
+def _occluded(depth, intr, kernel, threshold):
+    """Occlusion mask ``(H, W)`` bool of SPEC 4 (see ``occlusion_filter``).
+
+    Written so that each of the (2k+1)^2 - 1 offsets reads one shifted depth map only (one fused,
+    vectorised loop). With the centre ray r = (xc, yc, 1) (xc = (u - cx) / fx, yc = (v - cy) / fy,
+    rho = |r|), the centre point is P = d r and a neighbour at offset (dx, dy) is
+    Q = dn (r + o), o = (dx / fx, dy / fy, 0). With delta = dn - d and b = (r . o) / rho:
+        cos = (-P / |P|) . (Q - P) / |Q - P| = -A / sqrt(A^2 + (|o|^2 - b^2) dn^2),
+        A = rho delta + b dn,
+    the same value as the direct formula (|Q - P|^2 = A^2 + (|o|^2 - b^2) dn^2 exactly).
+    """
+    h, w = depth.shape
+    k = kernel
+    d = depth.astype(jnp.float32)
+    dt = d.dtype
+    fx, fy, cx, cy = (jnp.asarray(a, dt) for a in intr)
+    xc = (jnp.arange(w, dtype=dt)[None, :] - cx) / fx
+    yc = (jnp.arange(h, dtype=dt)[:, None] - cy) / fy
+    rho = jnp.sqrt(xc * xc + yc * yc + 1.0)
+    px = jnp.broadcast_to(xc / (fx * rho), (h, w))  # b = dx * px + dy * py
+    py = jnp.broadcast_to(yc / (fy * rho), (h, w))
+    rho = jnp.broadcast_to(rho, (h, w))
+    zp = jnp.pad(d, k)  # depth 0 (empty) outside the image
+    qmax = [jnp.full((h, w), -1.0, dt) for _ in range(4)]  # an empty quadrant contributes -1
+    for dy in range(-k, k + 1):
+        for dx in range(-k, k + 1):
+            if dy == 0 and dx == 0:
+                continue
+            o2 = (dx / fx) ** 2 + (dy / fy) ** 2
+            dn = zp[k + dy:k + dy + h, k + dx:k + dx + w]
+            b = dx * px + dy * py
+            a = rho * (dn - d) + b * dn
+            cos = -a * jax.lax.rsqrt(a * a + (o2 - b * b) * (dn * dn))
+            cos = jnp.where(dn > 0, cos, -1.0)
+            for q in _quadrants(dy, dx):
+                qmax[q] = jnp.maximum(qmax[q], cos)
+    total = (qmax[0] + qmax[1]) + (qmax[2] + qmax[3])
+    # occluded <=> total >= threshold, written as "not sqrt(max(threshold - total, 0)) > 0" (exact:
+    # a float difference is 0 only for equal operands). The sqrt marks the mask as expensive, so
+    # XLA materialises it once instead of duplicating the cheap max chain into every consumer of
+    # the mask, which would leave the 120 cosine maps as separate, unfused loops (about 8x slower
+    # inside a larger jit).
+    not_occ = jnp.sqrt(jnp.maximum(threshold - total, 0.0)) > 0
+    return (d > 0) & ~not_occ
+
+
+def _check_filter_args(depth, kernel, threshold):
+    if np.ndim(depth) != 2:
+        raise ValueError(f"depth must have shape (H, W), got {np.shape(depth)}")
+    if not isinstance(kernel, (int, np.integer)) or kernel < 1:
+        raise ValueError(f"kernel must be a Python int >= 1, got {kernel!r}")
+    if is_concrete(depth, threshold):
+        if not np.isfinite(threshold):
+            raise ValueError(f"threshold must be finite, got {threshold}")
+        dn = np.asarray(depth)
+        if not np.all(np.isfinite(dn)) or np.any(dn < 0):
+            raise ValueError("depth must be finite and >= 0 (0 = empty pixel)")
+
+
+def occlusion_filter(depth, intr: Intrinsics, *, kernel: int = 5, threshold: float = 3.0):
+    """Screen-space visibility filter (SPEC 4, after Pintus et al. 2011).
+
+    ``depth (H, W)`` metres (0 = empty) -> filtered depth ``(H, W)`` float32, occluded pixels set
+    to 0. For each non-empty pixel, its point P and the non-empty points of the (2k+1)^2
+    neighbourhood are back-projected with integer pixel coordinates; in each of the four quadrants
+    (which share the centre row/column) the largest cosine between -P/|P| and the direction from P
+    to the neighbour is taken (-1 when the quadrant is empty); the pixel is occluded when the sum
+    of the four is >= ``threshold``.
+    """
+    _check_filter_args(depth, kernel, threshold)
+    check_intrinsics(intr)
+    d = jnp.asarray(depth, jnp.float32)
+    return jnp.where(_occluded(d, intr, kernel, threshold), 0.0, d)
+
+
+def visible_depth_map(points, valid, intr: Intrinsics, height: int, width: int, *,
+                      kernel: int = 5, threshold: float = 3.0):
+    """``depth_map`` followed by ``occlusion_filter``: (depth ``(H, W)`` float32 metres, index
+    ``(H, W)`` int32), occluded and empty pixels are 0 / -1."""
+    if not isinstance(kernel, (int, np.integer)) or kernel < 1:
+        raise ValueError(f"kernel must be a Python int >= 1, got {kernel!r}")
+    depth, index = depth_map(points, valid, intr, height, width)
+    occ = _occluded(depth, intr, kernel, threshold)
+    return jnp.where(occ, 0.0, depth), jnp.where(occ, -1, index)
