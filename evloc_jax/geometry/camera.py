@@ -103,9 +103,8 @@ def undistort_pixels(uv, intr: Intrinsics, coeffs, model: str = "radtan") -> np.
     if model == "radtan":
         if D.size not in (4, 5, 8):
             raise ValueError(f"undistort_pixels: radtan needs 4, 5 or 8 coefficients, got {D.size}")
-        out = cv2.undistortPointsIter(
-            pts, K, D, None, K, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-        )
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+        out = cv2.undistortPoints(pts, K, D, R=None, P=K, criteria=crit)
     elif model == "equidistant":
         if D.size != 4:
             raise ValueError(f"undistort_pixels: equidistant needs 4 coefficients k1..k4, got {D.size}")
