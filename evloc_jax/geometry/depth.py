@@ -104,13 +104,15 @@ def _quadrants(dy: int, dx: int):
 def _occluded(depth, intr, kernel, threshold):
     """Occlusion mask ``(H, W)`` bool of SPEC 4 (see ``occlusion_filter``).
 
-    Written so that each of the (2k+1)^2 - 1 offsets reads one shifted depth map only (one fused,
-    vectorised loop). With the centre ray r = (xc, yc, 1) (xc = (u - cx) / fx, yc = (v - cy) / fy,
-    rho = |r|), the centre point is P = d r and a neighbour at offset (dx, dy) is
-    Q = dn (r + o), o = (dx / fx, dy / fy, 0). With delta = dn - d and b = (r . o) / rho:
+    Each neighbour offset reads one shifted depth map only. With the centre ray r = (xc, yc, 1)
+    (xc = (u - cx) / fx, yc = (v - cy) / fy, rho = |r|), the centre point is P = d r and the
+    neighbour at offset (dx, dy) is Q = dn (r + o), o = (dx / fx, dy / fy, 0). With
+    b = (r . o) / rho and A = rho (dn - d) + b dn:
         cos = (-P / |P|) . (Q - P) / |Q - P| = -A / sqrt(A^2 + (|o|^2 - b^2) dn^2),
-        A = rho delta + b dn,
-    the same value as the direct formula (|Q - P|^2 = A^2 + (|o|^2 - b^2) dn^2 exactly).
+    since |Q - P|^2 = A^2 + (|o|^2 - b^2) dn^2 exactly. A fori_loop runs over (quadrant, row of the
+    quadrant), 4 (k + 1) steps, each fusing the k + 1 offsets of one row into one vectorised loop
+    that updates its quadrant's running maximum in place: small to compile, and robust to XLA's
+    fusion choices when nested in a larger jit.
     """
     h, w = depth.shape
     k = kernel
@@ -124,27 +126,34 @@ def _occluded(depth, intr, kernel, threshold):
     py = jnp.broadcast_to(yc / (fy * rho), (h, w))
     rho = jnp.broadcast_to(rho, (h, w))
     zp = jnp.pad(d, k)  # depth 0 (empty) outside the image
-    qmax = [jnp.full((h, w), -1.0, dt) for _ in range(4)]  # an empty quadrant contributes -1
-    for dy in range(-k, k + 1):
-        for dx in range(-k, k + 1):
-            if dy == 0 and dx == 0:
-                continue
-            o2 = (dx / fx) ** 2 + (dy / fy) ** 2
-            dn = zp[k + dy:k + dy + h, k + dx:k + dx + w]
-            b = dx * px + dy * py
+
+    def row_step(step, qmax):
+        # Quadrants (SPEC 4, sharing the centre row/column): 0 = up-left, 1 = down-left,
+        # 2 = up-right, 3 = down-right; i = |dy| in 0..k.
+        q, i = step // (k + 1), step % (k + 1)
+        sy = jnp.where(q % 2 == 0, -1, 1)
+        sx = jnp.where(q < 2, -1, 1)
+        dy = sy * i
+        rows = jax.lax.dynamic_slice_in_dim(zp, k + dy, h, axis=0)
+        m = qmax[q]
+        for j in range(k + 1):  # |dx|
+            dx = sx * j
+            dn = jax.lax.dynamic_slice_in_dim(rows, k + dx, w, axis=1)
+            dxf, dyf = dx.astype(dt), dy.astype(dt)
+            o2 = (dxf / fx) ** 2 + (dyf / fy) ** 2
+            b = dxf * px + dyf * py
             a = rho * (dn - d) + b * dn
             cos = -a * jax.lax.rsqrt(a * a + (o2 - b * b) * (dn * dn))
-            cos = jnp.where(dn > 0, cos, -1.0)
-            for q in _quadrants(dy, dx):
-                qmax[q] = jnp.maximum(qmax[q], cos)
+            ok = dn > 0
+            if j == 0:
+                ok = ok & (i != 0)  # not the centre itself
+            m = jnp.maximum(m, jnp.where(ok, cos, -1.0))
+        return qmax.at[q].set(m)
+
+    # An empty quadrant contributes -1.
+    qmax = jax.lax.fori_loop(0, 4 * (k + 1), row_step, jnp.full((4, h, w), -1.0, dt))
     total = (qmax[0] + qmax[1]) + (qmax[2] + qmax[3])
-    # occluded <=> total >= threshold, written as "not sqrt(max(threshold - total, 0)) > 0" (exact:
-    # a float difference is 0 only for equal operands). The sqrt marks the mask as expensive, so
-    # XLA materialises it once instead of duplicating the cheap max chain into every consumer of
-    # the mask, which would leave the 120 cosine maps as separate, unfused loops (about 8x slower
-    # inside a larger jit).
-    not_occ = jnp.sqrt(jnp.maximum(threshold - total, 0.0)) > 0
-    return (d > 0) & ~not_occ
+    return (d > 0) & (total >= threshold)
 
 
 def _check_filter_args(depth, kernel, threshold):
