@@ -125,6 +125,7 @@ def _occluded(depth, intr, kernel, threshold):
     px = jnp.broadcast_to(xc / (fx * rho), (h, w))  # b = dx * px + dy * py
     py = jnp.broadcast_to(yc / (fy * rho), (h, w))
     rho = jnp.broadcast_to(rho, (h, w))
+    rho_d = rho * d
     zp = jnp.pad(d, k)  # depth 0 (empty) outside the image
 
     def row_step(step, qmax):
@@ -135,15 +136,17 @@ def _occluded(depth, intr, kernel, threshold):
         sx = jnp.where(q < 2, -1, 1)
         dy = sy * i
         rows = jax.lax.dynamic_slice_in_dim(zp, k + dy, h, axis=0)
+        dyf = dy.astype(dt)
+        b_row = dyf * py
         m = qmax[q]
         for j in range(k + 1):  # |dx|
             dx = sx * j
             dn = jax.lax.dynamic_slice_in_dim(rows, k + dx, w, axis=1)
-            dxf, dyf = dx.astype(dt), dy.astype(dt)
+            dxf = dx.astype(dt)
             o2 = (dxf / fx) ** 2 + (dyf / fy) ** 2
-            b = dxf * px + dyf * py
-            a = rho * (dn - d) + b * dn
-            cos = -a * jax.lax.rsqrt(a * a + (o2 - b * b) * (dn * dn))
+            b = dxf * px + b_row
+            neg_a = rho_d - (rho + b) * dn  # -A
+            cos = neg_a * jax.lax.rsqrt(neg_a * neg_a + (o2 - b * b) * (dn * dn))
             ok = dn > 0
             if j == 0:
                 ok = ok & (i != 0)  # not the centre itself
