@@ -1,0 +1,291 @@
+"""Tests of evloc_jax.pose.pnp: correspondences from flow and the PoseLib solve (SPEC 10).
+
+Synthetic samples are built here with plain numpy (SPEC 4-6 without the occlusion filter:
+random points need none): project with the initial and the true pose, z-buffer both, keep the
+points that win in both, flow = uv_true_int - uv_init_int at the initial-pose pixel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import poselib
+import pytest
+
+from evloc_jax.pose import pnp
+from evloc_jax.pose.pnp import PnPOptions
+
+H, W = 600, 960
+INTR = np.array([500.0, 500.0, 480.0, 300.0])
+
+
+# ---------------------------------------------------------------- plain-numpy references
+def euler_rzryrx(rx, ry, rz):
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def sample_perturbation(rng, max_rot=np.deg2rad(5.0), max_t=0.5, max_z=0.1):
+    """S = Trans(t) @ Rz Ry Rx (SPEC 5)."""
+    rx, ry, rz = rng.uniform(-max_rot, max_rot, 3)
+    t = np.array([rng.uniform(-max_t, max_t), rng.uniform(-max_t, max_t), rng.uniform(-max_z, max_z)])
+    S = np.eye(4)
+    S[:3, :3] = euler_rzryrx(rx, ry, rz)
+    S[:3, 3] = t
+    return S
+
+
+def zbuffer(X, intr, height, width):
+    """Integer pixels (SPEC 4) and a bool 'wins its pixel' per point; -1 pixels for invisible."""
+    fx, fy, cx, cy = intr
+    z = X[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = fx * X[:, 0] / z + cx
+        v = fy * X[:, 1] / z + cy
+    vis = (z > 0) & (u >= 0.1) & (u < width) & (v >= 0.1) & (v < height)
+    ui = np.where(vis, u, -1).astype(np.int64)
+    vi = np.where(vis, v, -1).astype(np.int64)
+    key = np.where(vis, vi * width + ui, -1)
+    idx = np.flatnonzero(vis)
+    order = idx[np.lexsort((z[idx], key[idx]))]
+    _, first = np.unique(key[order], return_index=True)
+    wins = np.zeros(len(X), bool)
+    wins[order[first]] = True
+    return ui, vi, wins
+
+
+def synthetic_sample(rng, n_points=40000, intr=INTR, height=H, width=W):
+    """(S, depth (H,W) initial pose, gt integer flow (H,W,2)) for random points in view."""
+    fx, fy, cx, cy = intr
+    S = sample_perturbation(rng)
+    z = rng.uniform(1.5, 10.0, n_points)
+    u = rng.uniform(-40, width + 40, n_points)
+    v = rng.uniform(-40, height + 40, n_points)
+    X_true = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], -1)
+    S_inv = np.linalg.inv(S)
+    X_init = X_true @ S_inv[:3, :3].T + S_inv[:3, 3]
+    ui0, vi0, w0 = zbuffer(X_init, intr, height, width)
+    ui1, vi1, w1 = zbuffer(X_true, intr, height, width)
+    keep = w0 & w1
+    depth = np.zeros((height, width), np.float32)
+    flow = np.zeros((height, width, 2), np.float32)
+    depth[vi0[keep], ui0[keep]] = X_init[keep, 2]
+    flow[vi0[keep], ui0[keep]] = np.stack([ui1[keep] - ui0[keep], vi1[keep] - vi0[keep]], -1)
+    return S, depth, flow
+
+
+def pose_error(S_est, S_true):
+    """(cm, deg) of S_est^-1 S_true (SPEC 11, exact metric)."""
+    D = np.linalg.inv(S_est) @ S_true
+    cos = np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)
+    return 100 * np.linalg.norm(D[:3, 3]), np.rad2deg(np.arccos(cos))
+
+
+def reproject(T, X, intr):
+    x = X @ T[:3, :3].T + T[:3, 3]
+    return np.stack([intr[0] * x[:, 0] / x[:, 2] + intr[2], intr[1] * x[:, 1] / x[:, 2] + intr[3]], -1)
+
+
+def noisy_correspondences(rng, n=3000, outliers=0.0, noise="t"):
+    """Random 3D points, a known pose, pixel observations with heavy-tailed noise and outliers."""
+    S = sample_perturbation(rng)
+    X = np.stack([rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(2, 10, n)], -1)
+    uv = reproject(S, X, INTR)
+    # heavy-tailed but bounded (|noise| <= 6 px per axis: every clean point within 12 px)
+    uv += np.clip((rng.standard_t(3, (n, 2)) if noise == "t" else rng.normal(size=(n, 2))) * 1.5, -6, 6)
+    k = int(outliers * n)
+    uv[:k] += rng.uniform(-80, 80, (k, 2))
+    return S, uv, X
+
+
+# ---------------------------------------------------------------- options
+def test_options_are_known_to_the_binding():
+    opts = PnPOptions()
+    ransac, bundle = opts.ransac_dict(), opts.bundle_dict()
+    assert set(ransac) <= set(dict(poselib.RansacOptions()))
+    assert set(bundle) <= set(dict(poselib.BundleOptions()))
+    assert ransac["max_reproj_error"] == 12.0 and ransac["seed"] == 0
+    assert bundle["loss_type"] == "HUBER" and bundle["loss_scale"] == 1.0
+
+
+def test_unknown_option_key_raises():
+    with pytest.raises(ValueError, match="max_reproj_err"):
+        pnp.checked_options({"max_reproj_err": 3.0}, dict(poselib.RansacOptions()), "poselib.RansacOptions")
+
+
+@pytest.mark.parametrize("kwargs", [dict(loss="FOO"), dict(max_reproj_error=0.0), dict(min_matches=3),
+                                    dict(camera_model="OPENCV"), dict(loss_scale=-1.0)])
+def test_bad_options_raise(kwargs):
+    with pytest.raises(ValueError, match="PnPOptions"):
+        PnPOptions(**kwargs)
+
+
+def test_threshold_changes_inliers():
+    rng = np.random.default_rng(3)
+    S, uv, X = noisy_correspondences(rng, outliers=0.3)
+    counts = []
+    for thr in (2.0, 4.0, 12.0):
+        res = pnp.estimate_pose(uv, X, INTR, W, H, options=PnPOptions(max_reproj_error=thr))
+        assert res.success
+        # independent count: residuals of the returned pose under the threshold
+        r = np.linalg.norm(reproject(res.pose, X, INTR) - uv, axis=1)
+        assert abs(res.num_inliers - np.sum(r < thr)) <= 0.01 * len(X)
+        counts.append(res.num_inliers)
+    assert counts[0] < counts[1] < counts[2]
+
+
+def _robust_cost(r2, loss):
+    if loss == "HUBER":  # scale 1: quadratic inside, linear outside
+        return np.sum(np.where(r2 <= 1.0, r2, 2.0 * np.sqrt(r2) - 1.0))
+    return np.sum(np.log1p(r2))  # CAUCHY, scale 1
+
+
+def test_huber_and_cauchy_refine_differently():
+    rng = np.random.default_rng(4)
+    S, uv, X = noisy_correspondences(rng, outliers=0.0)  # every point within 12 px: same inlier set
+    poses = {}
+    for loss in ("HUBER", "CAUCHY"):
+        res = pnp.estimate_pose(uv, X, INTR, W, H, options=PnPOptions(loss=loss))
+        assert res.success and res.num_inliers == len(X)
+        poses[loss] = res.pose
+    assert np.abs(poses["HUBER"] - poses["CAUCHY"]).max() > 1e-6
+    # each refinement minimises its own loss (property), so it beats the other pose on it
+    r2 = {k: np.sum((reproject(T, X, INTR) - uv) ** 2, axis=1) for k, T in poses.items()}
+    assert _robust_cost(r2["HUBER"], "HUBER") < _robust_cost(r2["CAUCHY"], "HUBER")
+    assert _robust_cost(r2["CAUCHY"], "CAUCHY") < _robust_cost(r2["HUBER"], "CAUCHY")
+
+
+def test_same_seed_same_result():
+    rng = np.random.default_rng(5)
+    S, uv, X = noisy_correspondences(rng, outliers=0.4)
+    a = pnp.estimate_pose(uv, X, INTR, W, H)
+    b = pnp.estimate_pose(uv, X, INTR, W, H)
+    np.testing.assert_array_equal(a.pose, b.pose)
+    assert a.num_inliers == b.num_inliers
+
+
+# ---------------------------------------------------------------- correspondences
+def _loop_reference(flow, depth, intr):
+    """Slow reference: pixel by pixel, a dict as the event-image z-buffer."""
+    fx, fy, cx, cy = intr
+    h, w = depth.shape
+    best = {}
+    for r in range(h):
+        for c in range(w):
+            d = float(depth[r, c])
+            if d <= 0:
+                continue
+            mu, mv = int(c + float(flow[r, c, 0])), int(r + float(flow[r, c, 1]))  # int() truncates
+            if not (0 <= mu < w and 0 <= mv < h):
+                continue
+            if (mv, mu) not in best or d < best[(mv, mu)][0]:
+                best[(mv, mu)] = (d, r, c)
+    keys = sorted(best)
+    p2 = np.array([[mu, mv] for mv, mu in keys], float).reshape(-1, 2)
+    p3 = np.array([[(best[k][2] - cx) / fx * best[k][0], (best[k][1] - cy) / fy * best[k][0], best[k][0]]
+                   for k in keys]).reshape(-1, 3)
+    return p2, p3
+
+
+def test_correspondences_match_loop_reference():
+    rng = np.random.default_rng(0)
+    h, w = 12, 16
+    depth = np.where(rng.random((h, w)) < 0.6, rng.choice([2.0, 3.0, 4.5], (h, w)), 0.0).astype(np.float32)
+    flow = rng.uniform(-3.5, 3.5, (h, w, 2)).astype(np.float32)  # many collisions, negatives, out of image
+    intr = np.array([20.0, 22.0, 7.5, 6.0])
+    p2, p3 = pnp.correspondences(flow, depth, intr)
+    r2, r3 = _loop_reference(flow, depth, intr)
+    assert len(p2) > 20
+    np.testing.assert_array_equal(p2, r2)
+    np.testing.assert_allclose(p3, r3, rtol=1e-12)
+
+
+def test_truncation_towards_zero_at_borders():
+    depth = np.zeros((4, 5), np.float32)
+    flow = np.zeros((4, 5, 2), np.float32)
+    depth[0, 0], flow[0, 0] = 1.0, (-0.5, -0.9)   # trunc(-0.5) = 0: kept at (0, 0)
+    depth[1, 0], flow[1, 0] = 1.0, (-1.0, 0.0)    # column -1: dropped
+    depth[2, 4], flow[2, 4] = 1.0, (0.99, 0.0)    # trunc(4.99) = 4: kept
+    depth[3, 4], flow[3, 4] = 1.0, (1.0, 0.0)     # column 5 = W: dropped
+    depth[3, 1], flow[3, 1] = 1.0, (np.nan, 0.0)  # non-finite: dropped
+    p2, _ = pnp.correspondences(flow, depth, [1.0, 1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(p2, [[0, 0], [4, 2]])
+
+
+def test_nearest_depth_wins_and_back_projection():
+    depth = np.zeros((6, 8), np.float32)
+    flow = np.zeros((6, 8, 2), np.float32)
+    depth[2, 3], flow[2, 3] = 5.0, (2.0, 1.0)   # -> (5, 3)
+    depth[4, 6], flow[4, 6] = 2.0, (-1.0, -1.0)  # -> (5, 3), nearer: wins
+    depth[1, 1], flow[1, 1] = 3.0, (0.0, 0.0)
+    intr = [10.0, 20.0, 4.0, 3.0]
+    p2, p3 = pnp.correspondences(flow, depth, intr)
+    np.testing.assert_array_equal(p2, [[1, 1], [5, 3]])
+    np.testing.assert_allclose(p3, [[(1 - 4) / 10 * 3, (1 - 3) / 20 * 3, 3], [(6 - 4) / 10 * 2, (4 - 3) / 20 * 2, 2]])
+
+
+@pytest.mark.parametrize("flow_shape,depth_shape", [((4, 5, 2), (4, 6)), ((4, 5), (4, 5)), ((4, 5, 2), (4, 5, 1))])
+def test_bad_shapes_raise(flow_shape, depth_shape):
+    with pytest.raises(ValueError, match="flow|depth"):
+        pnp.correspondences(np.zeros(flow_shape), np.zeros(depth_shape), INTR)
+
+
+def test_negative_depth_and_bad_intrinsics_raise():
+    with pytest.raises(ValueError, match="depth"):
+        pnp.correspondences(np.zeros((4, 5, 2)), -np.ones((4, 5)), INTR)
+    with pytest.raises(ValueError, match="intrinsics"):
+        pnp.correspondences(np.zeros((4, 5, 2)), np.ones((4, 5)), [0.0, 1.0, 2.0, 2.0])
+
+
+# ---------------------------------------------------------------- end to end
+def test_recovers_perturbation_from_ground_truth_flow():
+    rng = np.random.default_rng(7)
+    errs = []
+    for _ in range(5):
+        S, depth, flow = synthetic_sample(rng)
+        res = pnp.solve_pnp(flow, depth, INTR)
+        assert res.success and res.num_matches > 20000
+        assert res.pose.dtype == np.float64 and res.pose.shape == (4, 4)
+        errs.append(pose_error(res.pose, S))
+        initial = pose_error(np.eye(4), S)
+        assert errs[-1][0] < initial[0]
+    cm, deg = np.median(errs, axis=0)
+    assert cm < 1.0 and deg < 0.1, errs
+
+
+def test_few_matches_and_empty_depth_are_outliers():
+    rng = np.random.default_rng(8)
+    S, depth, flow = synthetic_sample(rng, n_points=3000)
+    rows, cols = np.nonzero(depth)
+    few = np.zeros_like(depth)
+    few[rows[:3], cols[:3]] = depth[rows[:3], cols[:3]]
+    res = pnp.solve_pnp(flow, few, INTR)
+    assert not res.success and res.num_matches == 3 and res.num_inliers == 0
+    np.testing.assert_array_equal(res.pose, np.eye(4))
+    res = pnp.solve_pnp(flow, np.zeros_like(depth), INTR)
+    assert not res.success and res.num_matches == 0
+    # every match outside the image: no correspondence at all
+    res = pnp.solve_pnp(np.full_like(flow, 5000.0), depth, INTR)
+    assert not res.success and res.num_matches == 0
+
+
+def test_batch_matches_serial():
+    rng = np.random.default_rng(9)
+    samples = [synthetic_sample(rng, n_points=4000) for _ in range(3)]
+    flows = np.stack([s[2] for s in samples])
+    depths = np.stack([s[1] for s in samples])
+    depths[1] = 0.0  # an outlier inside the batch
+    intr_b = np.stack([INTR] * 3)
+    serial = [pnp.solve_pnp(f, d, INTR) for f, d in zip(flows, depths)]
+    for intr, workers in ((INTR, 2), (intr_b, 1), (intr_b, None)):
+        batch = pnp.solve_pnp_batch(flows, depths, intr, workers=workers)
+        assert [r.success for r in batch] == [True, False, True]
+        for a, b in zip(batch, serial):
+            np.testing.assert_array_equal(a.pose, b.pose)
+            assert (a.num_matches, a.num_inliers) == (b.num_matches, b.num_inliers)
+    stacked = pnp.stack_results(serial)
+    assert stacked["poses"].shape == (3, 4, 4) and stacked["success"].tolist() == [True, False, True]
+    with pytest.raises(ValueError, match="intrinsics"):
+        pnp.solve_pnp_batch(flows, depths, np.stack([INTR] * 2))
