@@ -7,11 +7,16 @@ points that win in both, flow = uv_true_int - uv_init_int at the initial-pose pi
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax.numpy as jnp
 import numpy as np
 import poselib
 import pytest
 
 from evloc_jax.pose import pnp
+from evloc_jax.pose.localize import localize
 from evloc_jax.pose.pnp import PnPOptions
 
 H, W = 600, 960
@@ -289,3 +294,59 @@ def test_batch_matches_serial():
     assert stacked["poses"].shape == (3, 4, 4) and stacked["success"].tolist() == [True, False, True]
     with pytest.raises(ValueError, match="intrinsics"):
         pnp.solve_pnp_batch(flows, depths, np.stack([INTR] * 2))
+
+
+# ---------------------------------------------------------------- localize (stand-in network)
+class _Out(NamedTuple):
+    flow_up: jnp.ndarray
+    flow_low: jnp.ndarray
+    aux: None
+
+
+class _StandIn(nn.Module):
+    """Returns a stored flow (param "flow"), ramped over iterations so that only the last is exact."""
+
+    height: int
+    width: int
+    channels: int
+
+    @nn.compact
+    def __call__(self, depth, events, iters, train):
+        assert depth.shape[1:] == (self.height, self.width, 1), depth.shape
+        assert events.shape[1:] == (self.height, self.width, self.channels), events.shape
+        assert not train
+        flow = self.param("flow", nn.initializers.zeros, (self.height, self.width, 2))
+        ramp = (jnp.arange(1, iters + 1) / iters)[:, None, None, None, None]
+        flow_up = ramp * flow[None, None] * (depth > 0)  # (iters, B, H, W, 2)
+        return _Out(flow_up, flow_up[-1, :, ::8, ::8] / 8, None)
+
+
+def test_localize_with_stand_in_network_recovers_pose():
+    rng = np.random.default_rng(11)
+    S, depth, flow = synthetic_sample(rng)
+    model = _StandIn(H, W, 2)
+    variables = {"params": {"flow": jnp.asarray(flow)}}
+    events = rng.random((H, W, 2)).astype(np.float32)
+    pose, info = localize(events, depth[..., None] / 10.0, INTR, model, variables, iters=3)
+    reference = pnp.solve_pnp(flow, depth, INTR)
+    assert info["success"] and info["num_matches"] == reference.num_matches
+    np.testing.assert_array_equal(info["flow"], flow * (depth[..., None] > 0))
+    np.testing.assert_allclose(pose, reference.pose, atol=1e-6)
+    cm, deg = pose_error(pose, S)
+    assert cm < 1.0 and deg < 0.1
+    # (H, W) depth input and a failing sample: an outlier, not an exception
+    pose, info = localize(events, np.zeros((H, W), np.float32), INTR, model, variables, iters=3)
+    assert not info["success"] and info["num_matches"] == 0
+    np.testing.assert_array_equal(pose, np.eye(4))
+
+
+def test_localize_rejects_bad_inputs():
+    model = _StandIn(8, 16, 2)
+    variables = {"params": {"flow": jnp.zeros((8, 16, 2))}}
+    good_e, good_d = np.zeros((8, 16, 2), np.float32), np.zeros((8, 16, 1), np.float32)
+    with pytest.raises(ValueError, match="depth_input"):
+        localize(good_e, np.zeros((8, 15, 1)), INTR, model, variables)
+    with pytest.raises(ValueError, match="event_frame"):
+        localize(good_e + 2.0, good_d, INTR, model, variables)
+    with pytest.raises(ValueError, match="max_depth"):
+        localize(good_e, good_d, INTR, model, variables, max_depth=0.0)
