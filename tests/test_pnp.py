@@ -276,6 +276,44 @@ def test_few_matches_and_empty_depth_are_outliers():
     assert not res.success and res.num_matches == 0
 
 
+
+def test_degenerate_and_raising_solver_are_outliers(monkeypatch):
+    # coincident and collinear points: PoseLib returns a NaN pose with 0 inliers
+    same = np.tile([[0.0, 0.0, 5.0]], (10, 1))
+    line = np.stack([np.linspace(-1, 1, 10), np.zeros(10), np.full(10, 5.0)], -1)
+    for X in (same, line):
+        res = pnp.estimate_pose(reproject(np.eye(4), X, INTR), X, INTR, W, H)
+        assert not res.success and res.num_matches == 10
+        np.testing.assert_array_equal(res.pose, np.eye(4))
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("solver failure")
+
+    monkeypatch.setattr(pnp.poselib, "estimate_absolute_pose", boom)
+    S, uv, X = noisy_correspondences(np.random.default_rng(1), n=50)
+    res = pnp.estimate_pose(uv, X, INTR, W, H)
+    assert not res.success and res.num_matches == 50 and res.num_inliers == 0
+
+
+def test_intrinsics_forms_and_camera_dict():
+    class Intr(NamedTuple):  # same fields as geometry.camera.Intrinsics
+        fx: object
+        fy: object
+        cx: object
+        cy: object
+
+    np.testing.assert_array_equal(pnp.intrinsics_array(Intr(1.0, 2.0, 3.0, 4.0)), [1, 2, 3, 4])
+    batch = pnp.intrinsics_array(Intr(np.array([1.0, 5.0]), 2.0, 3.0, 4.0))
+    np.testing.assert_array_equal(batch, [[1, 2, 3, 4], [5, 2, 3, 4]])
+    assert pnp.camera_dict([500, 502, 480, 300], W, H) == {
+        "model": "PINHOLE", "width": W, "height": H, "params": [500.0, 502.0, 480.0, 300.0]}
+    assert pnp.camera_dict([500, 502, 480, 300], W, H, "SIMPLE_PINHOLE")["params"] == [501.0, 480.0, 300.0]
+    # SIMPLE_PINHOLE solves the same synthetic sample when fx == fy
+    S, depth, flow = synthetic_sample(np.random.default_rng(2), n_points=8000)
+    res = pnp.solve_pnp(flow, depth, INTR, options=PnPOptions(camera_model="SIMPLE_PINHOLE"))
+    cm, deg = pose_error(res.pose, S)
+    assert res.success and cm < 1.0 and deg < 0.1
+
 def test_batch_matches_serial():
     rng = np.random.default_rng(9)
     samples = [synthetic_sample(rng, n_points=4000) for _ in range(3)]
