@@ -1,0 +1,138 @@
+"""EventDepthRAFT: RAFT with a depth encoder and an event encoder, plus the optional OAM (SPEC 8).
+
+Flow is from the depth image towards the event image: the depth pixel (u, v) is seen at
+(u, v) + flow in the event frame. The refinement iterations run as one ``nn.scan`` over
+``RefinementStep`` (parameters broadcast), so a forward compiles the update block once whatever
+the number of iterations.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from evloc_jax.models.config import RAFTConfig
+from evloc_jax.models.corr import build_pyramid, correlation_volume, lookup
+from evloc_jax.models.encoders import BasicEncoder
+from evloc_jax.models.oam import OffsetHead, warp_features
+from evloc_jax.models.update import UpdateBlock
+from evloc_jax.models.upsample import convex_upsample
+
+
+class RAFTOutput(NamedTuple):
+    """flow_up (iters, B, H, W, 2) px after each iteration; flow_low (B, H/8, W/8, 2) px after the
+    last one; aux (iters, B, 6) [tx, ty, tz (m), rx, ry, rz (rad)] from the OAM, or None."""
+
+    flow_up: jax.Array
+    flow_low: jax.Array
+    aux: Optional[jax.Array]
+
+
+def coords_grid(b: int, h: int, w: int) -> jax.Array:
+    """Pixel coordinates (B, h, w, 2) with [..., 0] = x (column) and [..., 1] = y (row)."""
+    ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32),
+                          indexing="ij")
+    return jnp.broadcast_to(jnp.stack([xs, ys], axis=-1), (b, h, w, 2))
+
+
+class RefinementStep(UpdateBlock):
+    """One iteration, the body of the scan. carry (coords1, net); broadcast pyramid, inp, coords0.
+
+    Returns the new carry and (flow_up (B, H, W, 2), flow_low (B, h, w, 2)).
+    """
+
+    corr_radius: int = 4
+
+    def __call__(self, carry, pyramid, inp, coords0):
+        coords1, net = carry
+        coords1 = jax.lax.stop_gradient(coords1)  # detached at the start of each iteration
+        corr = lookup(pyramid, coords1, self.corr_radius)
+        net, mask, delta = self.update(net, inp, corr, coords1 - coords0)
+        coords1 = coords1 + delta  # F(t+1) = F(t) + Delta(t)
+        flow_low = coords1 - coords0
+        return (coords1, net), (convex_upsample(flow_low, mask), flow_low)
+
+
+class EventDepthRAFT(nn.Module):
+    """depth (B, H, W, 1) in [0, 1], events (B, H, W, C) in [0, 1] -> RAFTOutput.
+
+    ``train=True`` uses batch statistics in the context encoder (pass ``mutable=['batch_stats']``
+    to ``apply``) and dropout (``rngs={'dropout': key}`` when ``dropout > 0`` or the OAM is on).
+    """
+
+    config: RAFTConfig = RAFTConfig()
+
+    def check_inputs(self, depth, events) -> None:
+        cfg = self.config
+        if depth.ndim != 4 or depth.shape[-1] != 1:
+            raise ValueError(f"depth must be (B, H, W, 1), got shape {depth.shape}")
+        if events.ndim != 4 or events.shape[:3] != depth.shape[:3]:
+            raise ValueError(
+                f"events must be (B, H, W, C) with the depth's (B, H, W) = {depth.shape[:3]}, "
+                f"got shape {events.shape}")
+        if events.shape[-1] != cfg.event_channels:
+            raise ValueError(
+                f"events have {events.shape[-1]} channels but RAFTConfig.event_channels = "
+                f"{cfg.event_channels}: use the matching representation or change the config")
+        _, h, w, _ = depth.shape
+        if h % 8 or w % 8:
+            raise ValueError(f"H and W must be multiples of 8, got {h} x {w}: crop or pad the input")
+        need = 8 * 2 ** (cfg.corr_levels - 1)
+        if min(h, w) < need:
+            raise ValueError(f"H and W must be >= {need} for {cfg.corr_levels} correlation levels, "
+                             f"got {h} x {w}")
+        if cfg.oam and (h, w) != cfg.image_size:
+            raise ValueError(f"the OAM is built for image_size {cfg.image_size} but the input is "
+                             f"{h} x {w}: set RAFTConfig.image_size to the input size")
+
+    @nn.compact
+    def __call__(self, depth: jax.Array, events: jax.Array, *, iters: Optional[int] = None,
+                 train: bool = False) -> RAFTOutput:
+        cfg = self.config
+        iters = cfg.iters if iters is None else int(iters)
+        if iters < 1:
+            raise ValueError(f"iters must be >= 1, got {iters}")
+        self.check_inputs(depth, events)
+        depth = 2.0 * depth.astype(jnp.float32) - 1.0
+        events = 2.0 * events.astype(jnp.float32) - 1.0
+
+        fmap1 = BasicEncoder(cfg.feature_dim, "instance", cfg.dropout, name="fnet_lidar")(depth, train)
+        fmap2 = BasicEncoder(cfg.feature_dim, "instance", cfg.dropout, name="fnet_event")(events, train)
+        pyramid = build_pyramid(correlation_volume(fmap1, fmap2), cfg.corr_levels)
+
+        ctx = BasicEncoder(cfg.hidden_dim + cfg.context_dim, "batch", cfg.dropout, name="cnet")(
+            depth, train)
+        net = jnp.tanh(ctx[..., : cfg.hidden_dim])
+        inp = nn.relu(ctx[..., cfg.hidden_dim:])
+
+        b, h, w, _ = fmap1.shape
+        coords0 = coords_grid(b, h, w)
+        step = nn.remat(RefinementStep, prevent_cse=False) if cfg.remat else RefinementStep
+        scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False},
+                       in_axes=(nn.broadcast, nn.broadcast, nn.broadcast), length=iters)
+        _, (flow_up, flow_low) = scan(hidden_dim=cfg.hidden_dim, corr_radius=cfg.corr_radius, name="update_block")(
+            (coords0, net), pyramid, inp, coords0)
+
+        aux = None
+        if cfg.oam:
+            warped = warp_features(fmap1, flow_low, cfg.oam_warp)
+            aux = OffsetHead(cfg.oam_dropout, name="offset_head")(warped, fmap2, train)
+        return RAFTOutput(flow_up=flow_up, flow_low=flow_low[-1], aux=aux)
+
+
+def init_variables(model: EventDepthRAFT, key: jax.Array, batch_size: int = 1) -> dict:
+    """Initialise {'params', 'batch_stats'} with one iteration on zeros of the config's image size."""
+    cfg = model.config
+    h, w = cfg.image_size if cfg.oam else (64, 64)
+    h, w = max(h, 8 * 2 ** (cfg.corr_levels - 1)), max(w, 8 * 2 ** (cfg.corr_levels - 1))
+    depth = jnp.zeros((batch_size, h, w, 1), jnp.float32)
+    events = jnp.zeros((batch_size, h, w, cfg.event_channels), jnp.float32)
+    return dict(model.init({"params": key}, depth, events, iters=1, train=False))
+
+
+def count_params(variables: dict) -> int:
+    """Number of trainable parameters (the 'params' collection)."""
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(variables["params"])))
