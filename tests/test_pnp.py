@@ -84,8 +84,11 @@ def synthetic_sample(rng, n_points=40000, intr=INTR, height=H, width=W):
 def pose_error(S_est, S_true):
     """(cm, deg) of S_est^-1 S_true (SPEC 11, exact metric)."""
     D = np.linalg.inv(S_est) @ S_true
-    cos = np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)
-    return 100 * np.linalg.norm(D[:3, 3]), np.rad2deg(np.arccos(cos))
+    R = D[:3, :3]
+    # atan2 of (sin, cos): unlike arccos of the trace, not thrown off at small angles by a
+    # rotation that is orthonormal only to float32 precision
+    sin = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+    return 100 * np.linalg.norm(D[:3, 3]), np.rad2deg(np.arctan2(sin, (np.trace(R) - 1) / 2))
 
 
 def reproject(T, X, intr):
@@ -259,6 +262,43 @@ def test_recovers_perturbation_from_ground_truth_flow():
     cm, deg = np.median(errs, axis=0)
     assert cm < 1.0 and deg < 0.1, errs
 
+
+
+def test_recovers_perturbation_from_geometry_target_flow():
+    """Same check through the geometry package: sampled S, target_flow (z-buffer + occlusion
+    filter in both views), pose_error. With the mask: the pixels of the loss; without it: the
+    whole filtered depth map, as at test time (zero-flow pixels unseen in the true view are then
+    wrong matches that RANSAC must reject)."""
+    jax = pytest.importorskip("jax")
+    from evloc_jax.geometry.camera import Intrinsics
+    from evloc_jax.geometry.flow_target import target_flow
+    from evloc_jax.geometry.se3 import sample_perturbation as sample_S
+    from evloc_jax.pose.errors import pose_error as geometry_pose_error
+
+    intr = Intrinsics(*INTR)
+    rng = np.random.default_rng(12)
+    masked, full = [], []
+    for i in range(3):
+        S = np.asarray(sample_S(jax.random.PRNGKey(i), np.deg2rad(5.0), 0.5, 0.1), np.float64)
+        n = 40000
+        z, u, v = rng.uniform(1.5, 10.0, n), rng.uniform(-40, W + 40, n), rng.uniform(-40, H + 40, n)
+        X = np.stack([(u - INTR[2]) / INTR[0] * z, (v - INTR[3]) / INTR[1] * z, z], -1).astype(np.float32)
+        # kernel=1: what is checked is the convention shared by target_flow and PnP, not the
+        # filter's size; the default kernel (5) only costs a longer compile (~10 s on CPU)
+        tg = target_flow(X, np.ones(n, bool), S.astype(np.float32), intr, H, W, kernel=1)
+        flow, mask, depth = np.asarray(tg.flow), np.asarray(tg.mask), np.asarray(tg.depth)
+        res = pnp.solve_pnp(flow, np.where(mask, depth, 0.0), intr)
+        assert res.success and res.num_matches == mask.sum() > 10000
+        cm, deg = (float(e) for e in geometry_pose_error(res.pose, S))
+        np.testing.assert_allclose((cm, deg), pose_error(res.pose, S), rtol=1e-3, atol=1e-4)
+        masked.append((cm, deg))
+        res = pnp.solve_pnp(flow, depth, intr)
+        assert res.success and res.num_inliers < res.num_matches
+        full.append(pose_error(res.pose, S))
+    cm, deg = np.median(masked, axis=0)
+    assert cm < 1.0 and deg < 0.1, masked
+    cm, deg = np.median(full, axis=0)
+    assert cm < 2.0 and deg < 0.2, full
 
 def test_few_matches_and_empty_depth_are_outliers():
     rng = np.random.default_rng(8)
