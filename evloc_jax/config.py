@@ -1,0 +1,329 @@
+"""Experiment configuration: one TOML file -> frozen dataclasses.
+
+A file has a top-level ``seed`` and the sections ``[data]``, ``[model]``, ``[train]``, ``[eval]``;
+every key is optional (defaults follow SPEC.md and the authors' release). An unknown key or a
+value of the wrong type raises one ``ValueError`` naming the key and the file. Lists become tuples
+so that a config is hashable and can be a static argument of ``jax.jit``.
+
+    cfg = load_config("configs/m3ed_falcon_indoor_tsts.toml", overrides=["train.lr=1e-4"])
+    model_cfg = model_config(cfg)          # the models' RAFTConfig, built lazily
+    save_config(cfg, workdir / "config.json"); diff_configs(cfg, other) -> ["train.lr: ..."]
+
+Units: metres, degrees only where the name says ``_deg``, microseconds (``window_us``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# channels of each event representation (SPEC 3); "grayscale" is the conventional-camera baseline
+REPRESENTATION_CHANNELS = {"tsts": 2, "ts": 2, "silc": 2, "voxel": 10, "count": 2, "grayscale": 1}
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which sequences, how samples are built (SPEC 1-7)."""
+
+    dataset: str = "m3ed"  # "m3ed" | "mvsec"; synthetic sequences use the m3ed layout
+    root: str = "data"  # folder holding <seq>_data.h5, <seq>_pose_gt.h5, <seq>_global.pcd
+    train_sequences: tuple[str, ...] = ()
+    train_cameras: tuple[str, ...] = ("left", "right")
+    test_sequence: str = ""
+    test_camera: str = "left"
+    test_perturbations: str = ""  # CSV id,tx,ty,tz,rx,ry,rz (SPEC 5); "" = generate from the seed
+    perturbation_seed: int = 0
+    max_rot_deg: float = 5.0
+    max_trans: float = 0.5  # metres
+    max_z: float = 0.1  # metres, limit of |tz|
+    margin: int = 70  # pose indices skipped at each end of a sequence
+    window_us: int = 100_000
+    crop: tuple[int, int] = (600, 960)  # (H, W) pixels
+    local_map_x: tuple[float, float] = (-1.0, 10.0)  # metres, LiDAR frame
+    local_map_y: tuple[float, float] = (-5.0, 5.0)
+    max_depth: float = 10.0  # metres; depth input = depth / max_depth
+    occlusion_kernel: int = 5
+    occlusion_threshold: float = 3.0
+    representation: str = "tsts"
+    augment: bool = True
+    mirror_p: float = 0.5
+    rotate_deg: float = 5.0
+    cache_dir: str = ""  # "" = no cache
+    batch_size: int = 2
+    num_workers: int = 0
+    shuffle_seed: int = 0
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Mirrors the models' RAFTConfig (SPEC 8); the image size comes from ``data.crop``."""
+
+    event_channels: int = 2
+    feature_dim: int = 256
+    hidden_dim: int = 128
+    context_dim: int = 128
+    corr_levels: int = 4
+    corr_radius: int = 4
+    dropout: float = 0.0
+    oam: bool = False
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation (SPEC 9). ``weight_decay`` is the paper's 1e-4 (the release uses 5e-5)."""
+
+    lr: float = 4e-5
+    weight_decay: float = 1e-4
+    eps: float = 1e-8
+    epochs: int = 100
+    schedule: str = "onecycle"  # "onecycle" | "constant"
+    warmup: float = 0.05  # one-cycle pct_start
+    clip_norm: float = 1.0
+    iters: int = 12
+    gamma: float = 0.8
+    oam_gradient: str = "stop"  # "stop" (release) | "through"
+    workdir: str = "runs/default"
+    keep: int = 3  # latest checkpoints kept
+    val_every: int = 1  # epochs between validations
+    log_every: int = 50  # steps between metric lines
+    init_from: str = ""  # checkpoint directory to initialise params from (fine-tuning)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    iters: int = 24
+    metric: str = "exact"  # "exact" | "reference" (SPEC 11)
+    max_reproj_error: float = 12.0  # pixels
+    out_dir: str = "results"
+
+
+@dataclass(frozen=True)
+class Config:
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+SECTIONS = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}
+CHOICES = {
+    "data.dataset": ("m3ed", "mvsec"),
+    "data.test_camera": ("left", "right"),
+    "data.representation": tuple(REPRESENTATION_CHANNELS),
+    "train.schedule": ("onecycle", "constant"),
+    "train.oam_gradient": ("stop", "through"),
+    "eval.metric": ("exact", "reference"),
+}
+
+
+def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; return it with lists turned into tuples."""
+
+    def bad(expected: str) -> ValueError:
+        return ValueError(f"{source}: {key} must be {expected}, got {value!r}")
+
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad("true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad("an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad("a number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise bad("a string")
+        return value
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise bad("a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]", source) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise bad(f"a list of {len(args)} values")
+        return tuple(_coerce(v, a, f"{key}[{i}]", source) for i, (v, a) in enumerate(zip(value, args)))
+    raise TypeError(f"unsupported annotation {tp} for {key}")  # a bug in this file, not bad input
+
+
+def _build_section(cls: type, values: dict, section: str, source: str):
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ValueError(
+                f"{source}: unknown key {section}.{key}; known keys of [{section}]: "
+                f"{', '.join(sorted(known))}"
+            )
+        kwargs[key] = _coerce(value, hints[key], f"{section}.{key}", source)
+    return cls(**kwargs)
+
+
+def _validate(cfg: Config, source: str) -> None:
+    for key, allowed in CHOICES.items():
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
+        if value not in allowed:
+            raise ValueError(f"{source}: {key} = {value!r}; choose one of {', '.join(allowed)}")
+    for cam in cfg.data.train_cameras:
+        if cam not in ("left", "right"):
+            raise ValueError(f"{source}: data.train_cameras holds {cam!r}; use 'left' and/or 'right'")
+    channels = REPRESENTATION_CHANNELS[cfg.data.representation]
+    if cfg.model.event_channels != channels:
+        raise ValueError(
+            f"{source}: model.event_channels = {cfg.model.event_channels} but representation "
+            f"{cfg.data.representation!r} has {channels} channels; set model.event_channels = {channels}"
+        )
+    h, w = cfg.data.crop
+    if h % 8 or w % 8 or h <= 0 or w <= 0:
+        raise ValueError(f"{source}: data.crop = {list(cfg.data.crop)} must be positive multiples of 8")
+    positive = {"train.lr": cfg.train.lr, "train.epochs": cfg.train.epochs,
+                "train.iters": cfg.train.iters, "eval.iters": cfg.eval.iters,
+                "data.batch_size": cfg.data.batch_size, "train.keep": cfg.train.keep,
+                "train.val_every": cfg.train.val_every, "train.log_every": cfg.train.log_every}
+    for key, value in positive.items():
+        if value <= 0:
+            raise ValueError(f"{source}: {key} = {value} must be > 0")
+    if not 0.0 < cfg.train.warmup < 1.0:
+        raise ValueError(f"{source}: train.warmup = {cfg.train.warmup} must lie in (0, 1)")
+
+
+def config_from_dict(raw: dict, source: str = "<dict>") -> Config:
+    """Build a Config from nested plain values (as read from TOML or JSON)."""
+    kwargs: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key == "seed":
+            kwargs["seed"] = _coerce(value, int, "seed", source)
+        elif key in SECTIONS:
+            if not isinstance(value, dict):
+                raise ValueError(f"{source}: [{key}] must be a table (section)")
+            kwargs[key] = _build_section(SECTIONS[key], value, key, source)
+        else:
+            raise ValueError(
+                f"{source}: unknown key {key}; top level holds seed, [data], [model], [train], [eval]"
+            )
+    cfg = Config(**kwargs)
+    _validate(cfg, source)
+    return cfg
+
+
+def _apply_override(raw: dict, override: str) -> None:
+    """``"train.lr=1e-4"``: the right-hand side is parsed as a TOML value (strings quoted or bare)."""
+    if "=" not in override:
+        raise ValueError(f"override {override!r} must look like section.key=value")
+    path, text = (s.strip() for s in override.split("=", 1))
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text  # a bare word such as representation=voxel
+    parts = path.split(".")
+    if len(parts) == 1 and parts[0] == "seed":
+        raw["seed"] = value
+    elif len(parts) == 2 and parts[0] in SECTIONS:
+        raw.setdefault(parts[0], {})[parts[1]] = value
+    else:
+        raise ValueError(f"override {override!r}: key must be seed or <data|model|train|eval>.<name>")
+
+
+def load_config(path: str | os.PathLike, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Read a TOML experiment file, apply ``section.key=value`` overrides, validate."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    for override in overrides:
+        _apply_override(raw, override)
+    source = str(path) if not overrides else f"{path} (with overrides {list(overrides)})"
+    return config_from_dict(raw, source)
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """Nested plain dict (tuples as lists): JSON- and TOML-friendly."""
+
+    def plain(x):
+        if isinstance(x, (tuple, list)):
+            return [plain(v) for v in x]
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items()}
+        return x
+
+    return plain(dataclasses.asdict(cfg))
+
+
+def save_config(cfg: Config, path: str | os.PathLike) -> None:
+    """Write the resolved config as JSON (temp file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(config_to_dict(cfg), f, indent=2, sort_keys=True)
+    os.replace(tmp, path)
+
+
+def read_saved_config(path: str | os.PathLike) -> Config:
+    """Read a config written by ``save_config``."""
+    path = Path(path)
+    return config_from_dict(json.loads(path.read_text()), str(path))
+
+
+def diff_configs(a: Config, b: Config, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Lines ``"section.key: a_value != b_value"`` for every field that differs."""
+    da, db = config_to_dict(a), config_to_dict(b)
+    out = []
+    for key in sorted(set(da) | set(db)):
+        va, vb = da.get(key), db.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            for sub in sorted(set(va) | set(vb)):
+                name = f"{key}.{sub}"
+                if name not in ignore and va.get(sub) != vb.get(sub):
+                    out.append(f"{name}: {va.get(sub)!r} != {vb.get(sub)!r}")
+        elif key not in ignore and va != vb:
+            out.append(f"{key}: {va!r} != {vb!r}")
+    return out
+
+
+def model_config(cfg: Config):
+    """The models' ``RAFTConfig`` for this experiment (imports evloc_jax.models lazily).
+
+    ``image_size`` is ``data.crop`` and ``iters`` is ``train.iters``, where RAFTConfig has those
+    fields. A [model] value that RAFTConfig cannot take raises ValueError.
+    """
+    from evloc_jax.models import RAFTConfig  # noqa: PLC0415 (lazy on purpose)
+
+    accepted = {f.name for f in dataclasses.fields(RAFTConfig)}
+    values = dataclasses.asdict(cfg.model)
+    derived = {"image_size": tuple(cfg.data.crop), "iters": cfg.train.iters}
+    kwargs = {}
+    for key, value in values.items():
+        if key in accepted:
+            kwargs[key] = value
+        elif value != getattr(ModelConfig(), key):
+            raise ValueError(f"model.{key} = {value!r} is set but RAFTConfig has no field {key}")
+    for key, value in derived.items():
+        if key in accepted:
+            kwargs[key] = value
+    return RAFTConfig(**kwargs)
+
+
+__all__ = [
+    "Config", "DataConfig", "ModelConfig", "TrainConfig", "EvalConfig", "REPRESENTATION_CHANNELS",
+    "load_config", "config_from_dict", "config_to_dict", "save_config", "read_saved_config",
+    "diff_configs", "model_config",
+]

@@ -1,0 +1,78 @@
+"""Jitted train and eval steps (model-agnostic: the model is an argument).
+
+    train_step = make_train_step(model, cfg)      # (state, batch) -> (state, metrics)
+    eval_step = make_eval_step(model, cfg)        # (state, batch) -> metrics
+
+batch: depth (B,H,W,1) in [0,1], events (B,H,W,C) in [0,1], flow (B,H,W,2) px, mask (B,H,W)
+bool; with the OAM also points (B,N,3), valid (B,N), perturbation (B,4,4), intrinsics (B,4).
+The dropout key of step s is ``fold_in(state.rng, s)``, so a resumed run draws the same keys.
+A step whose loss or gradient is not finite leaves the state unchanged (metrics show it); the
+loop then stops.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from evloc_jax.training.loss import flow_metrics, sequence_loss
+from evloc_jax.training.targets import OAM_KEYS, step_targets
+
+BATCH_KEYS = ("depth", "events", "flow", "mask") + OAM_KEYS
+
+
+def select_batch(batch: dict) -> dict:
+    """The array entries a step uses (other keys, e.g. sample ids, stay on the host)."""
+    missing = [k for k in BATCH_KEYS[:4] if k not in batch]
+    if missing:
+        raise ValueError(f"batch lacks {', '.join(missing)}; a batch needs depth, events, flow, mask")
+    return {k: batch[k] for k in BATCH_KEYS if k in batch}
+
+
+def train_step_fn(model, cfg):
+    """The pure (unjitted) train step; jit it yourself or use ``make_train_step``."""
+    iters, gamma = cfg.train.iters, cfg.train.gamma
+
+    def loss_fn(params, state, batch, key):
+        variables = {"params": params, "batch_stats": state.batch_stats}
+        out, new_vars = model.apply(variables, batch["depth"], batch["events"], iters=iters,
+                                    train=True, rngs={"dropout": key}, mutable=["batch_stats"])
+        target, mask = step_targets(out, batch, cfg)
+        loss, metrics = sequence_loss(out.flow_up, target, mask, gamma)
+        return loss, (metrics, new_vars.get("batch_stats", state.batch_stats))
+
+    def step(state, batch):
+        key = jax.random.fold_in(state.rng, state.step)
+        grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+        (loss, (metrics, batch_stats)), grads = grad_fn(state.params, state, batch, key)
+        grad_norm = optax.global_norm(grads)
+        new_state = state.apply_gradients(grads, batch_stats)
+        ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        # a non-finite step keeps the previous state (the loop stops on it)
+        new_state = jax.tree.map(lambda new, old: jnp.where(ok, new, old), new_state, state)
+        metrics = dict(metrics, grad_norm=grad_norm, finite=ok)
+        return new_state, metrics
+
+    return step
+
+
+def make_train_step(model, cfg):
+    """``jax.jit`` of the train step, donating the state."""
+    return jax.jit(train_step_fn(model, cfg), donate_argnums=0)
+
+
+def eval_step_fn(model, cfg):
+    iters = cfg.eval.iters
+
+    def step(state, batch):
+        variables = {"params": state.params, "batch_stats": state.batch_stats}
+        out = model.apply(variables, batch["depth"], batch["events"], iters=iters, train=False)
+        return flow_metrics(out.flow_up[-1], batch["flow"], batch["mask"])
+
+    return step
+
+
+def make_eval_step(model, cfg):
+    """``jax.jit`` of the test-mode step (``eval.iters`` iterations, running batch statistics)."""
+    return jax.jit(eval_step_fn(model, cfg))
