@@ -44,15 +44,14 @@ def sequence_loss(flow_preds, target, mask, gamma: float = 0.8):
     Returns (loss scalar, metrics of the last iteration, see ``flow_metrics``).
     """
     n = flow_preds.shape[0]
-    if target.ndim == 4:
-        target = jnp.broadcast_to(target, flow_preds.shape)
-    if mask.ndim == 3:
-        mask = jnp.broadcast_to(mask, flow_preds.shape[:-1])
-    if target.shape != flow_preds.shape or mask.shape != flow_preds.shape[:-1]:
+    if (target.shape not in (flow_preds.shape, flow_preds.shape[1:])
+            or mask.shape not in (flow_preds.shape[:-1], flow_preds.shape[1:-1])):
         raise ValueError(
             f"sequence_loss: flow_preds {flow_preds.shape}, target {target.shape}, mask {mask.shape} "
             "do not agree; expected (iters,B,H,W,2), (B,H,W,2) and (B,H,W)"
         )
+    target = jnp.broadcast_to(target, flow_preds.shape)
+    mask = jnp.broadcast_to(mask, flow_preds.shape[:-1])
     valid = mask.astype(jnp.float32)
     # gamma^(n-i-1) for i = 0..n-1: the last iteration weighs 1
     weights = gamma ** jnp.arange(n - 1, -1, -1, dtype=jnp.float32)

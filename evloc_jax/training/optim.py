@@ -28,10 +28,15 @@ def onecycle_linear(max_lr: float, total_steps: int, pct_start: float = 0.05,
 
     def schedule(step):
         s = jnp.asarray(step, jnp.float32)
-        pct_up = jnp.clip(s / peak_step, 0.0, 1.0) if peak_step > 0 else 1.0
-        up = initial + (max_lr - initial) * pct_up
-        pct_down = jnp.clip((s - peak_step) / (last_step - peak_step), 0.0, 1.0)
-        down = max_lr + (final - max_lr) * pct_down
+        # a * (1 - pct) + b * pct with both weights formed directly: no float32 cancellation
+        if peak_step > 0:
+            up = initial * jnp.clip((peak_step - s) / peak_step, 0.0, 1.0) + \
+                max_lr * jnp.clip(s / peak_step, 0.0, 1.0)
+        else:
+            up = jnp.asarray(max_lr, jnp.float32)
+        span = last_step - peak_step
+        down = max_lr * jnp.clip((last_step - s) / span, 0.0, 1.0) + \
+            final * jnp.clip((s - peak_step) / span, 0.0, 1.0)
         return jnp.where(s <= peak_step, up, down)
 
     return schedule
