@@ -38,7 +38,8 @@ class DataConfig:
     train_cameras: tuple[str, ...] = ("left", "right")
     test_sequence: str = ""
     test_camera: str = "left"
-    test_perturbations: str = ""  # CSV id,tx,ty,tz,rx,ry,rz (SPEC 5); "" = generate from the seed
+    # CSV id,tx,ty,tz,rx,ry,rz (SPEC 5); a missing file is generated once from perturbation_seed
+    test_perturbations: str = ""
     perturbation_seed: int = 0
     max_rot_deg: float = 5.0
     max_trans: float = 0.5  # metres
