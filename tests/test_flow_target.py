@@ -81,7 +81,7 @@ def test_flow_agrees_with_per_point_projection(seed):
         x, y, z = pts[i].astype(np.float64)
         ut, vt = int(INTR.fx * x / z + INTR.cx), int(INTR.fy * y / z + INTR.cy)
         assert (ut - c, vt - r) == tuple(flow[r, c])
-    assert np.all(flow[~mask] == 0) or np.all(np.linalg.norm(flow[~mask], axis=-1)[np.any(flow[~mask] != 0, -1)] >= 400)
+    assert np.all(flow[~mask] == 0)  # small perturbation: no flow reaches 400 px
     fl = target_flow_float(pts, valid, S.astype(np.float32), INTR, H, W)
     kept = mask & np.asarray(fl.mask)
     assert np.abs(np.asarray(fl.flow)[kept] - flow[kept]).max() < 1.0 + 1e-4  # truncation only
