@@ -81,7 +81,7 @@ def timed(fn, repeats):
         t0 = time.perf_counter()
         out = fn()
         ts.append(time.perf_counter() - t0)
-    return out, 1000 * float(np.median(ts))
+    return out, (1000 * float(np.median(ts)), 1000 * float(np.min(ts)))
 
 
 def main(argv=None):
@@ -130,11 +130,12 @@ def main(argv=None):
           f"visible_depth_map {compile_s['both']:.2f} s")
     print(f"# pixels filled {np.mean(np.asarray(dj) > 0):.3f}, kept after filter {np.mean(np.asarray(vd) > 0):.3f}; "
           f"z-buffer identical to numpy: {same_zb}; filter agreement with numpy: {agree:.5f}")
-    print("| stage | jax (ms) | numpy (ms) | numpy / jax |")
-    print("|---|---|---|---|")
+    print("| stage | jax median (ms) | jax best (ms) | numpy median (ms) | numpy / jax |")
+    print("|---|---|---|---|---|")
+    n_both = (n_zb[0] + n_oc[0], n_zb[1] + n_oc[1])
     for name, tj, tn in (("z-buffer", t_zb, n_zb), ("occlusion filter", t_oc, n_oc),
-                         ("both (visible_depth_map)", t_both, n_zb + n_oc)):
-        print(f"| {name} | {tj:.1f} | {tn:.1f} | {tn / tj:.1f}x |")
+                         ("both (visible_depth_map)", t_both, n_both)):
+        print(f"| {name} | {tj[0]:.1f} | {tj[1]:.1f} | {tn[0]:.1f} | {tn[0] / tj[0]:.1f}x |")
     return 0
 
 

@@ -107,12 +107,14 @@ def _occluded(depth, intr, kernel, threshold):
     Each neighbour offset reads one shifted depth map only. With the centre ray r = (xc, yc, 1)
     (xc = (u - cx) / fx, yc = (v - cy) / fy, rho = |r|), the centre point is P = d r and the
     neighbour at offset (dx, dy) is Q = dn (r + o), o = (dx / fx, dy / fy, 0). With
-    b = (r . o) / rho and A = rho (dn - d) + b dn:
-        cos = (-P / |P|) . (Q - P) / |Q - P| = -A / sqrt(A^2 + (|o|^2 - b^2) dn^2),
-    since |Q - P|^2 = A^2 + (|o|^2 - b^2) dn^2 exactly. A fori_loop runs over (quadrant, row of the
-    quadrant), 4 (k + 1) steps, each fusing the k + 1 offsets of one row into one vectorised loop
-    that updates its quadrant's running maximum in place: small to compile, and robust to XLA's
-    fusion choices when nested in a larger jit.
+    b = (r . o) / rho, N = rho d - (rho + b) dn and B2 = (|o|^2 - b^2) dn^2 > 0:
+        cos = (-P / |P|) . (Q - P) / |Q - P| = N / sqrt(N^2 + B2)
+    (|Q - P|^2 = N^2 + B2 exactly). cos is increasing in s = N |N| / B2, so each quadrant keeps
+    the maximum of s (one division per offset, no square root) and converts it once at the end:
+    cos = sign(s) / sqrt(1 + 1 / |s|) (s = -inf, an empty quadrant, gives -1).
+    A fori_loop runs over (quadrant, row of the quadrant), 4 (k + 1) steps, each fusing the k + 1
+    offsets of one row into one vectorised loop that updates its quadrant's running maximum in
+    place: small to compile, and robust to XLA's fusion choices when nested in a larger jit.
     """
     h, w = depth.shape
     k = kernel
@@ -128,7 +130,7 @@ def _occluded(depth, intr, kernel, threshold):
     rho_d = rho * d
     zp = jnp.pad(d, k)  # depth 0 (empty) outside the image
 
-    def row_step(step, qmax):
+    def row_step(step, smax):
         # Quadrants (SPEC 4, sharing the centre row/column): 0 = up-left, 1 = down-left,
         # 2 = up-right, 3 = down-right; i = |dy| in 0..k.
         q, i = step // (k + 1), step % (k + 1)
@@ -138,23 +140,23 @@ def _occluded(depth, intr, kernel, threshold):
         rows = jax.lax.dynamic_slice_in_dim(zp, k + dy, h, axis=0)
         dyf = dy.astype(dt)
         b_row = dyf * py
-        m = qmax[q]
+        m = smax[q]
         for j in range(k + 1):  # |dx|
             dx = sx * j
             dn = jax.lax.dynamic_slice_in_dim(rows, k + dx, w, axis=1)
             dxf = dx.astype(dt)
             o2 = (dxf / fx) ** 2 + (dyf / fy) ** 2
             b = dxf * px + b_row
-            neg_a = rho_d - (rho + b) * dn  # -A
-            cos = neg_a * jax.lax.rsqrt(neg_a * neg_a + (o2 - b * b) * (dn * dn))
+            num = rho_d - (rho + b) * dn
+            s_val = num * jnp.abs(num) / ((o2 - b * b) * (dn * dn))
             ok = dn > 0
             if j == 0:
                 ok = ok & (i != 0)  # not the centre itself
-            m = jnp.maximum(m, jnp.where(ok, cos, -1.0))
-        return qmax.at[q].set(m)
+            m = jnp.maximum(m, jnp.where(ok, s_val, -jnp.inf))
+        return smax.at[q].set(m)
 
-    # An empty quadrant contributes -1.
-    qmax = jax.lax.fori_loop(0, 4 * (k + 1), row_step, jnp.full((4, h, w), -1.0, dt))
+    smax = jax.lax.fori_loop(0, 4 * (k + 1), row_step, jnp.full((4, h, w), -jnp.inf, dt))
+    qmax = jnp.sign(smax) * jax.lax.rsqrt(1.0 + 1.0 / jnp.abs(smax))  # empty quadrant: -1
     total = (qmax[0] + qmax[1]) + (qmax[2] + qmax[3])
     return (d > 0) & (total >= threshold)
 
