@@ -102,6 +102,11 @@ def test_float_flow_gradient_matches_finite_differences():
         fd = np.array([(f(p0 + eps * e) - f(p0 - eps * e)) / (2 * eps) for e in np.eye(6)])
         assert np.all(np.isfinite(g)) and np.abs(g).max() > 1.0
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-4)
+        # NaN in padded (invalid) slots changes neither the flow nor the gradient (no NaN leak).
+        pts_nan = pts.at[0].set(jnp.nan).at[7].set(jnp.nan)
+        valid_nan = valid.at[0].set(False).at[7].set(False)
+        g_nan = jax.grad(lambda p: jnp.sum(w * target_flow_float(pts_nan, valid_nan, se3.params_to_transform(p), INTR, H, W).flow))(p0)
+        assert np.all(np.isfinite(g_nan))
 
 
 def test_empty_view_and_vmap():

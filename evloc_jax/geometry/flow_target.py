@@ -30,6 +30,12 @@ class FlowTarget(NamedTuple):
     depth: jax.Array
 
 
+def _clean(points, valid):
+    # Padded (invalid) slots may hold anything, NaN included: zero them so that no NaN reaches a
+    # gradient through the gathers below (0 * NaN = NaN in the backward pass).
+    return jnp.where(valid[:, None], points, 0.0)
+
+
 def _visibility(points_true, valid, S, intr, height, width, kernel, threshold):
     """Integer pipeline shared by both targets.
 
@@ -60,6 +66,7 @@ def _finish(flow, keep, depth, max_flow):
 
 @partial(jax.jit, static_argnames=("height", "width", "kernel"))
 def _target_flow(points_true, valid, S, intr, height, width, kernel, threshold, max_flow):
+    points_true = _clean(points_true, valid)
     keep, idx, depth_i, _ = _visibility(points_true, valid, S, intr, height, width, kernel, threshold)
     flat_t, _, _, _ = pixel_indices(points_true, valid, intr, height, width)
     row_t, col_t = flat_t // width, flat_t % width
@@ -74,6 +81,7 @@ def _target_flow(points_true, valid, S, intr, height, width, kernel, threshold, 
 @partial(jax.jit, static_argnames=("height", "width", "kernel"))
 def _target_flow_float(points_true, valid, S, intr, height, width, kernel, threshold, max_flow):
     sg = jax.lax.stop_gradient
+    points_true = _clean(points_true, valid)
     keep, idx, depth_i, _ = _visibility(sg(points_true), valid, sg(S), intr, height, width,
                                         kernel, threshold)
     keep, idx = sg(keep), sg(idx)
