@@ -428,3 +428,37 @@ def test_localize_rejects_bad_inputs():
         localize(good_e + 2.0, good_d, INTR, model, variables)
     with pytest.raises(ValueError, match="max_depth"):
         localize(good_e, good_d, INTR, model, variables, max_depth=0.0)
+
+
+def test_localize_with_tiny_event_depth_raft():
+    """Smoke test with the real network at a tiny size and random weights: the API contract
+    between models and localize holds (shapes, last-iteration flow, a rigid float64 pose or the
+    identity of an outlier). What localize does with the flow is checked by the stand-in test."""
+    import jax
+
+    from evloc_jax.models import EventDepthRAFT, RAFTConfig
+
+    cfg = RAFTConfig(feature_dim=32, hidden_dim=16, context_dim=16, corr_levels=2, corr_radius=2)
+    model = EventDepthRAFT(cfg)
+    h, w = 32, 48
+    rng = np.random.default_rng(13)
+    events = rng.random((h, w, 2)).astype(np.float32)
+    depth_in = np.where(rng.random((h, w)) < 0.5, rng.uniform(0.2, 0.8, (h, w)), 0.0).astype(np.float32)
+    # random weights of the right shapes without compiling an init (an eager init takes over a
+    # minute on CPU, a jitted one a second compile of the network)
+    shapes = jax.eval_shape(lambda key: model.init({"params": key}, jnp.zeros((1, h, w, 1)),
+                                                   jnp.zeros((1, h, w, 2)), iters=1, train=False),
+                            jax.random.PRNGKey(0))
+    variables = jax.tree_util.tree_map_with_path(
+        lambda path, s: (np.ones(s.shape, s.dtype) if "var" in jax.tree_util.keystr(path)
+                         else (0.05 * rng.standard_normal(s.shape)).astype(s.dtype)), shapes)
+    intr = [40.0, 40.0, w / 2, h / 2]
+    pose, info = localize(events, depth_in[..., None], intr, model, variables, iters=2)
+    assert info["flow"].shape == (h, w, 2) and info["flow"].dtype == np.float32
+    assert np.all(np.isfinite(info["flow"])) and np.any(info["flow"] != 0)
+    assert pose.shape == (4, 4) and pose.dtype == np.float64
+    np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-9)
+    np.testing.assert_array_equal(pose[3], [0, 0, 0, 1])
+    assert isinstance(info["success"], bool) and info["num_matches"] <= (depth_in > 0).sum()
+    if not info["success"]:
+        np.testing.assert_array_equal(pose, np.eye(4))
