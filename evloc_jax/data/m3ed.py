@@ -1,0 +1,239 @@
+"""A lazily read M3ED sequence (layout in SPEC 13): events, poses, calibration, local maps.
+
+Files, for sequence ``<seq>`` under ``root``: ``<seq>_data.h5`` (events, calibration, OVC images),
+``<seq>_pose_gt.h5`` (poses) and ``<seq>_global.pcd`` (the map, first-LiDAR frame L0). HDF5 files
+stay open and only slices are read: an event window reads ``ms_map_idx`` around the window, then
+that slice of ``t``, then searchsorted gives the exact ``(t_i - window, t_i]`` bounds.
+
+Frames and directions (see docs/data.md):
+- ``Ln_T_L0[i]`` maps map points (L0) into the LiDAR frame at pose i;
+- ``/ouster/calib/T_to_prophesee_left`` maps LiDAR points into the left event camera;
+- ``/prophesee/right/calib/T_to_prophesee_left`` maps right-camera points into the left camera, so
+  a point of the left camera frame is ``inv(T) @ X_left`` in the right camera frame.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from evloc_jax.data import h5util
+from evloc_jax.data.pcd import read_pcd
+
+CAMERAS = ("left", "right")
+
+
+class CameraCalib(NamedTuple):
+    """Calibration of one event camera: intrinsics (4,) [fx, fy, cx, cy] pixels, distortion model
+    name and coefficients, resolution, and ``T_cam_lidar`` (4, 4) float64 (LiDAR -> this camera)."""
+
+    intrinsics: np.ndarray
+    distortion_model: str
+    distortion_coeffs: np.ndarray
+    width: int
+    height: int
+    T_cam_lidar: np.ndarray
+
+
+class EventWindow(NamedTuple):
+    """Events of one window: x, y (N,) int32 pixels, t (N,) int64 us, p (N,) int8 0/1, and the
+    window ``(t_start, t_end]`` in us."""
+
+    x: np.ndarray
+    y: np.ndarray
+    t: np.ndarray
+    p: np.ndarray
+    t_start: int
+    t_end: int
+
+
+def _as_str(v) -> str:
+    v = v[()] if hasattr(v, "shape") and v.shape == () else v
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.ndarray):
+        v = v.reshape(-1)[0]
+        return v.decode() if isinstance(v, bytes) else str(v)
+    return str(v)
+
+
+def crop_box(points: np.ndarray, x_range, y_range) -> np.ndarray:
+    """Boolean (N,) mask of points with x_range[0] < x < x_range[1] and y_range[0] < y < y_range[1]."""
+    x, y = points[:, 0], points[:, 1]
+    return (x > x_range[0]) & (x < x_range[1]) & (y > y_range[0]) & (y < y_range[1])
+
+
+def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(4, 4) @ (N, 3) points in float64 -> (N, 3) float64."""
+    T = np.asarray(T, np.float64)
+    return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+class M3EDSequence:
+    """One M3ED-layout sequence, opened lazily (picklable: worker processes reopen the files).
+
+    Args:
+      root: folder holding the three files.
+      name: sequence name ``<seq>``.
+      window_us: event window length (us), SPEC 1: 100 ms.
+      local_map_x, local_map_y: the LiDAR-frame crop box (metres), SPEC 2.
+    """
+
+    def __init__(self, root: str | os.PathLike, name: str, *, window_us: int = 100_000,
+                 local_map_x=(-1.0, 10.0), local_map_y=(-5.0, 5.0)):
+        self.root = Path(root)
+        self.name = name
+        self.window_us = int(window_us)
+        self.local_map_x = tuple(float(v) for v in local_map_x)
+        self.local_map_y = tuple(float(v) for v in local_map_y)
+        self.data_path = self.root / f"{name}_data.h5"
+        self.pose_path = self.root / f"{name}_pose_gt.h5"
+        self.map_path = self.root / f"{name}_global.pcd"
+        for p in (self.data_path, self.pose_path, self.map_path):
+            if not p.exists():
+                raise FileNotFoundError(f"M3ED sequence {name!r}: file {p} does not exist")
+        self._data = None
+        self._pose = None
+        self._map = None
+        self._calib: dict[str, CameraCalib] = {}
+        pose = self._pose_file()
+        self.ts = np.asarray(h5util.read(h5util.dataset(pose, "ts")), np.int64)
+        self.Ln_T_L0 = np.asarray(h5util.read(h5util.dataset(pose, "Ln_T_L0")), np.float64)
+        if self.Ln_T_L0.shape != (len(self.ts), 4, 4):
+            raise ValueError(f"{self.pose_path}: Ln_T_L0 has shape {self.Ln_T_L0.shape}, expected "
+                             f"({len(self.ts)}, 4, 4) to match ts")
+
+    # -- files ------------------------------------------------------------------------------
+    def _data_file(self):
+        if self._data is None:
+            self._data = h5util.open_h5(self.data_path)
+        return self._data
+
+    def _pose_file(self):
+        if self._pose is None:
+            self._pose = h5util.open_h5(self.pose_path)
+        return self._pose
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_data"] = state["_pose"] = state["_map"] = None
+        return state
+
+    def close(self) -> None:
+        for f in (self._data, self._pose):
+            if f is not None:
+                f.close()
+        self._data = self._pose = None
+
+    # -- poses ------------------------------------------------------------------------------
+    @property
+    def num_poses(self) -> int:
+        return len(self.ts)
+
+    def check_index(self, index: int) -> int:
+        if not 0 <= int(index) < self.num_poses:
+            raise ValueError(f"pose index {index} is out of range for sequence {self.name!r} "
+                             f"({self.num_poses} poses: 0..{self.num_poses - 1})")
+        return int(index)
+
+    # -- calibration ------------------------------------------------------------------------
+    def calib(self, camera: str) -> CameraCalib:
+        """Calibration of ``camera`` ("left" | "right"); T_cam_lidar maps LiDAR -> camera."""
+        if camera not in CAMERAS:
+            raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
+        if camera not in self._calib:
+            f = self._data_file()
+            g = f"/prophesee/{camera}/calib/"
+            intr = np.asarray(h5util.read(h5util.dataset(f, g + "intrinsics")), np.float64)
+            res = np.asarray(h5util.read(h5util.dataset(f, g + "resolution"))).reshape(-1)
+            coeffs = np.asarray(h5util.read(h5util.dataset(f, g + "distortion_coeffs")), np.float64)
+            model = _as_str(h5util.read(h5util.dataset(f, g + "distortion_model")))
+            T_left_lidar = np.asarray(
+                h5util.read(h5util.dataset(f, "/ouster/calib/T_to_prophesee_left")), np.float64)
+            if camera == "left":
+                T = T_left_lidar
+            else:  # right-camera points = inv(T_left_right) @ left-camera points
+                T_left_right = np.asarray(h5util.read(h5util.dataset(f, g + "T_to_prophesee_left")),
+                                          np.float64)
+                T = np.linalg.inv(T_left_right) @ T_left_lidar
+            self._calib[camera] = CameraCalib(intr.reshape(4), model, coeffs.reshape(-1),
+                                              int(res[0]), int(res[1]), T)
+        return self._calib[camera]
+
+    # -- events -----------------------------------------------------------------------------
+    def num_events(self, camera: str) -> int:
+        return h5util.dataset(self._data_file(), f"/prophesee/{camera}/t").shape[0]
+
+    def event_window(self, index: int, camera: str = "left") -> EventWindow:
+        """Events with t in ``(ts[index] - window_us, ts[index]]``, read as slices only."""
+        index = self.check_index(index)
+        t_end = int(self.ts[index])
+        return self.events_between(t_end - self.window_us, t_end, camera)
+
+    def events_between(self, t_start: int, t_end: int, camera: str = "left") -> EventWindow:
+        """Events with ``t_start < t <= t_end`` (us) of ``camera``."""
+        if camera not in CAMERAS:
+            raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
+        f = self._data_file()
+        g = f"/prophesee/{camera}/"
+        ms = h5util.dataset(f, g + "ms_map_idx")
+        t_ds = h5util.dataset(f, g + "t")
+        n = t_ds.shape[0]
+        # ms_map_idx[k] = index of the first event with t >= k ms; widen by 1 ms on each side so
+        # an off-by-one in a file's convention cannot cut the window, then search exactly.
+        lo_ms = max(0, t_start // 1000 - 1)
+        hi_ms = t_end // 1000 + 2
+        if lo_ms >= ms.shape[0]:
+            a = b = n
+        else:
+            idx = np.asarray(h5util.read(ms, np.s_[lo_ms:hi_ms + 1]), np.int64)
+            a = int(idx[0])
+            b = int(idx[-1]) if hi_ms < ms.shape[0] else n
+        a, b = min(max(a, 0), n), min(max(b, a), n)
+        t = np.asarray(h5util.read(t_ds, np.s_[a:b]), np.int64)
+        i0 = a + int(np.searchsorted(t, t_start, side="right"))
+        i1 = a + int(np.searchsorted(t, t_end, side="right"))
+        sl = np.s_[i0:i1]
+        return EventWindow(
+            x=np.asarray(h5util.read(h5util.dataset(f, g + "x"), sl), np.int32),
+            y=np.asarray(h5util.read(h5util.dataset(f, g + "y"), sl), np.int32),
+            t=t[i0 - a:i1 - a],
+            p=np.asarray(h5util.read(h5util.dataset(f, g + "p"), sl), np.int8),
+            t_start=int(t_start), t_end=int(t_end))
+
+    # -- map --------------------------------------------------------------------------------
+    def global_map(self) -> np.ndarray:
+        """(N, 3) float32 map points in the L0 frame (read once, kept)."""
+        if self._map is None:
+            self._map = read_pcd(self.map_path)
+        return self._map
+
+    def local_map(self, index: int, camera: str = "left") -> np.ndarray:
+        """SPEC 2: map points in the camera frame at pose ``index``, (M, 3) float32 metres.
+
+        L0 -> Ln by ``Ln_T_L0[index]``, keep the LiDAR-frame crop box, then LiDAR -> camera."""
+        index = self.check_index(index)
+        pts_l = apply_transform(self.Ln_T_L0[index], self.global_map())
+        keep = crop_box(pts_l, self.local_map_x, self.local_map_y)
+        return apply_transform(self.calib(camera).T_cam_lidar, pts_l[keep]).astype(np.float32)
+
+    # -- grayscale --------------------------------------------------------------------------
+    def has_grayscale(self, which: str = "left") -> bool:
+        return f"/ovc/{which}/data" in self._data_file()
+
+    def grayscale(self, index: int, which: str = "left") -> np.ndarray:
+        """The OVC image nearest in time to pose ``index``: (H, W) uint8 (800 x 1280 in M3ED)."""
+        index = self.check_index(index)
+        f = self._data_file()
+        ts = np.asarray(h5util.read(h5util.dataset(f, "/ovc/ts")), np.int64)
+        data = h5util.dataset(f, f"/ovc/{which}/data")
+        if len(ts) == 0:
+            raise ValueError(f"{self.data_path}: /ovc/ts is empty")
+        k = int(np.clip(np.searchsorted(ts, self.ts[index]), 1, len(ts) - 1)) if len(ts) > 1 else 0
+        if len(ts) > 1 and abs(ts[k - 1] - self.ts[index]) <= abs(ts[k] - self.ts[index]):
+            k -= 1
+        img = np.asarray(h5util.read(data, k))
+        return img[..., 0] if img.ndim == 3 else img

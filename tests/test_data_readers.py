@@ -1,0 +1,243 @@
+"""M3ED / MVSEC / PCD readers against files written here with plain h5py and bytes."""
+
+from __future__ import annotations
+
+import struct
+
+import h5py
+import numpy as np
+import pytest
+
+from evloc_jax.data.m3ed import M3EDSequence
+from evloc_jax.data.mvsec import MVSECSequence, parse_kalibr_yaml, voxel_downsample
+from evloc_jax.data.pcd import _lzf_decompress, read_pcd, read_pcd_fields, write_pcd
+
+
+def _rot_z(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _T(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def write_tiny_m3ed(root, name="tiny", n_events=5000, with_ovc=True):
+    """A tiny M3ED layout by hand: returns the arrays written, for hand-computed expectations."""
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.integers(0, 1_000_000, n_events)).astype(np.int64)  # 1 s of events
+    x = rng.integers(0, 64, n_events).astype(np.uint16)
+    y = rng.integers(0, 48, n_events).astype(np.uint16)
+    p = rng.integers(0, 2, n_events).astype(np.int8)
+    ms = np.searchsorted(t, np.arange(0, 1001) * 1000).astype(np.uint64)
+    T_left_lidar = _T(np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0.0]]), [0.1, -0.2, 0.05])
+    T_left_right = _T(_rot_z(0.01), [0.12, 0.0, 0.0])  # right-camera points -> left frame
+    with h5py.File(root / f"{name}_data.h5", "w") as f:
+        for cam, T in (("left", np.eye(4)), ("right", T_left_right)):
+            g = f.create_group(f"prophesee/{cam}")
+            for k, v in (("x", x), ("y", y), ("t", t), ("p", p), ("ms_map_idx", ms)):
+                g.create_dataset(k, data=v, chunks=True, compression="lzf")
+            c = g.create_group("calib")
+            c["intrinsics"] = np.array([50.0, 51.0, 32.0, 24.0]) + (cam == "right")
+            c["distortion_model"] = "radtan"
+            c["distortion_coeffs"] = np.zeros(4)
+            c["resolution"] = np.array([64, 48])
+            c["T_to_prophesee_left"] = T
+            c["camera_model"] = "pinhole"
+        f["ouster/calib/T_to_prophesee_left"] = T_left_lidar
+        if with_ovc:
+            f["ovc/left/data"] = np.arange(5 * 8 * 12, dtype=np.uint8).reshape(5, 8, 12, 1)
+            f["ovc/ts"] = np.array([0, 250_000, 500_000, 750_000, 1_000_000], np.int64)
+    n_pose = 10
+    ts = (np.arange(n_pose) * 100_000 + 50_000).astype(np.int64)
+    Ln_T_L0 = np.stack([_T(_rot_z(0.05 * i), [-0.3 * i, 0.1, 0.0]) for i in range(n_pose)])
+    with h5py.File(root / f"{name}_pose_gt.h5", "w") as f:
+        f["ts"] = ts
+        f["Ln_T_L0"] = Ln_T_L0
+        f["Cn_T_C0"] = Ln_T_L0
+        f["ts_map_prophesee_left"] = np.searchsorted(t, ts)
+    pts = rng.uniform([-4, -8, -2], [14, 8, 2], (3000, 3)).astype(np.float32)
+    write_pcd(root / f"{name}_global.pcd", pts)
+    return dict(t=t, x=x, y=y, p=p, ts=ts, Ln_T_L0=Ln_T_L0, pts=pts,
+                T_left_lidar=T_left_lidar, T_left_right=T_left_right)
+
+
+def test_m3ed_windows_poses_intrinsics(tmp_path):
+    d = write_tiny_m3ed(tmp_path)
+    seq = M3EDSequence(tmp_path, "tiny")
+    assert seq.num_poses == 10
+    np.testing.assert_array_equal(seq.ts, d["ts"])
+    np.testing.assert_array_equal(seq.Ln_T_L0, d["Ln_T_L0"])
+    c = seq.calib("left")
+    np.testing.assert_array_equal(c.intrinsics, [50, 51, 32, 24])
+    assert (c.width, c.height, c.distortion_model) == (64, 48, "radtan")
+    np.testing.assert_array_equal(seq.calib("right").intrinsics, [51, 52, 33, 25])
+    for i in (0, 3, 9):
+        w = seq.event_window(i, "left")
+        sel = (d["t"] > d["ts"][i] - 100_000) & (d["t"] <= d["ts"][i])
+        np.testing.assert_array_equal(w.t, d["t"][sel])
+        np.testing.assert_array_equal(w.x, d["x"][sel])
+        np.testing.assert_array_equal(w.y, d["y"][sel])
+        np.testing.assert_array_equal(w.p, d["p"][sel])
+    # a window boundary exactly on an event time: (t0, t1] excludes t0, includes t1
+    t_a, t_b = int(d["t"][100]), int(d["t"][200])
+    w = seq.events_between(t_a, t_b)
+    np.testing.assert_array_equal(w.t, d["t"][(d["t"] > t_a) & (d["t"] <= t_b)])
+
+
+def test_m3ed_local_maps_left_and_right(tmp_path):
+    d = write_tiny_m3ed(tmp_path)
+    seq = M3EDSequence(tmp_path, "tiny")
+    i = 4
+    P = d["pts"].astype(np.float64)
+    T = d["Ln_T_L0"][i]
+    PL = np.array([T[:3, :3] @ q + T[:3, 3] for q in P])  # slow reference, one point at a time
+    keep = (PL[:, 0] > -1) & (PL[:, 0] < 10) & (PL[:, 1] > -5) & (PL[:, 1] < 5)
+    left = np.array([d["T_left_lidar"][:3, :3] @ q + d["T_left_lidar"][:3, 3] for q in PL[keep]])
+    np.testing.assert_allclose(seq.local_map(i, "left"), left, atol=1e-5)
+    T_right_left = np.linalg.inv(d["T_left_right"])
+    right = left @ T_right_left[:3, :3].T + T_right_left[:3, 3]
+    np.testing.assert_allclose(seq.local_map(i, "right"), right, atol=1e-5)
+    # a right-camera point taken to the left frame by T_to_prophesee_left gives the left point
+    back = right @ d["T_left_right"][:3, :3].T + d["T_left_right"][:3, 3]
+    np.testing.assert_allclose(back, left, atol=1e-5)
+
+
+def test_m3ed_grayscale_nearest(tmp_path):
+    write_tiny_m3ed(tmp_path)
+    seq = M3EDSequence(tmp_path, "tiny")
+    img = seq.grayscale(3)  # pose time 350 ms -> nearest OVC frame 250 ms (index 1)
+    ref = np.arange(5 * 8 * 12, dtype=np.uint8).reshape(5, 8, 12)[1]
+    np.testing.assert_array_equal(img, ref)
+    assert seq.grayscale(6).tolist() == np.arange(480, dtype=np.uint8).reshape(5, 8, 12)[3].tolist()
+
+
+def test_m3ed_bad_input(tmp_path):
+    write_tiny_m3ed(tmp_path)
+    with pytest.raises(FileNotFoundError, match="nothere_data.h5"):
+        M3EDSequence(tmp_path, "nothere")
+    seq = M3EDSequence(tmp_path, "tiny")
+    with pytest.raises(ValueError, match="pose index 10 is out of range"):
+        seq.event_window(10)
+    with pytest.raises(ValueError, match="camera must be"):
+        seq.calib("middle")
+    seq.close()
+    with h5py.File(tmp_path / "tiny_data.h5", "a") as f:
+        del f["ouster/calib/T_to_prophesee_left"]
+    seq = M3EDSequence(tmp_path, "tiny")
+    with pytest.raises(KeyError, match=r"tiny_data.h5.*ouster/calib/T_to_prophesee_left"):
+        seq.local_map(0)
+    seq.close()
+    # a truncated file: a clear error naming it
+    raw = (tmp_path / "tiny_pose_gt.h5").read_bytes()
+    (tmp_path / "tiny_pose_gt.h5").write_bytes(raw[: len(raw) // 3])
+    with pytest.raises(ValueError, match="tiny_pose_gt.h5.*truncated"):
+        M3EDSequence(tmp_path, "tiny")
+
+
+def test_pcd_ascii_binary_compressed(tmp_path):
+    rng = np.random.default_rng(1)
+    pts = rng.normal(size=(50, 3)).astype(np.float32)
+    inten = rng.uniform(size=50).astype(np.float32)
+    for kind in ("ascii", "binary"):
+        write_pcd(tmp_path / f"a_{kind}.pcd", pts, intensity=inten, data=kind)
+        np.testing.assert_allclose(read_pcd(tmp_path / f"a_{kind}.pcd"), pts, rtol=1e-6)
+        np.testing.assert_allclose(read_pcd_fields(tmp_path / f"a_{kind}.pcd")["intensity"], inten,
+                                   rtol=1e-6)
+    # binary_compressed, column-major, written by hand with an all-literal LZF stream
+    raw = b"".join(np.ascontiguousarray(pts[:, k]).tobytes() for k in range(3))
+    lzf = b"".join(bytes([len(raw[i:i + 32]) - 1]) + raw[i:i + 32] for i in range(0, len(raw), 32))
+    head = (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 50\nHEIGHT 1\n"
+            b"POINTS 50\nDATA binary_compressed\n")
+    (tmp_path / "c.pcd").write_bytes(head + struct.pack("<II", len(lzf), len(raw)) + lzf)
+    np.testing.assert_array_equal(read_pcd(tmp_path / "c.pcd"), pts)
+    # a back reference: "abc" then copy 6 bytes from distance 3 -> "abcabcabc"
+    assert _lzf_decompress(bytes([2]) + b"abc" + bytes([(4 << 5) | 0, 2]), 9) == b"abcabcabc"
+    (tmp_path / "t.pcd").write_bytes((tmp_path / "a_binary.pcd").read_bytes()[:-40])
+    with pytest.raises(ValueError, match="truncated"):
+        read_pcd(tmp_path / "t.pcd")
+
+
+def test_voxel_downsample_against_loop():
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-1, 1, (400, 3))
+    out = voxel_downsample(pts, 0.5)
+    groups = {}
+    for q in pts:  # slow reference
+        groups.setdefault(tuple(np.floor(q / 0.5).astype(int)), []).append(q)
+    ref = np.array([np.mean(groups[k], axis=0) for k in sorted(groups)])
+    np.testing.assert_allclose(out, ref, atol=1e-6)
+
+
+KALIBR = """cam0:
+  T_cam_imu:
+  - [1.0, 0.0, 0.0, 0.1]
+  - [0.0, 1.0, 0.0, 0.0]
+  - [0.0, 0.0, 1.0, 0.0]
+  - [0.0, 0.0, 0.0, 1.0]
+  cam_overlaps: [1]
+  camera_model: pinhole
+  distortion_coeffs: [-0.048, 0.011, -0.055, 0.0215]
+  distortion_model: equidistant
+  intrinsics: [226.38, 226.15, 173.64, 133.73]
+  resolution: [346, 260]
+  rostopic: /davis/left/image_raw
+"""
+
+
+def test_kalibr_subset():
+    c = parse_kalibr_yaml(KALIBR)["cam0"]
+    assert c["intrinsics"] == [226.38, 226.15, 173.64, 133.73]
+    assert c["resolution"] == [346, 260] and c["distortion_model"] == "equidistant"
+    assert np.asarray(c["T_cam_imu"]).shape == (4, 4) and c["T_cam_imu"][0][3] == 0.1
+
+
+def test_mvsec_events_poses_map(tmp_path):
+    rng = np.random.default_rng(3)
+    t0 = 1_500_000_000.25
+    n = 3000
+    t = np.sort(rng.uniform(t0, t0 + 1.0, n))
+    ev = np.stack([rng.integers(0, 346, n), rng.integers(0, 260, n), t,
+                   rng.choice([-1.0, 1.0], n)], 1)
+    ev[0, 2] = t0
+    pose_ts = t0 + 0.2 + 0.1 * np.arange(6)
+    T_world_cam = np.stack([_T(_rot_z(0.1 * k), [0.5 * k, 0, 0]) for k in range(6)])
+    T_cam_lidar = _T(np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0.0]]), [0, 0.05, 0])
+    scans = np.full((3, 5, 4), np.nan, np.float32)
+    scans[0, :3, :3] = [[2, 0, 0], [3, 1, 0], [4, -1, 0.5]]
+    scans[2, :2, :3] = [[5, 0, 0], [6, 2, 0]]
+    scans_ts = pose_ts[[0, 2, 4]] + 0.001
+    with h5py.File(tmp_path / "fly_data.hdf5", "w") as f:
+        f["davis/left/events"] = ev
+        f["velodyne/scans"] = scans
+        f["velodyne/scans_ts"] = scans_ts
+    with h5py.File(tmp_path / "fly_gt.hdf5", "w") as f:
+        f["davis/left/pose"] = T_world_cam
+        f["davis/left/pose_ts"] = pose_ts
+    seq = MVSECSequence(tmp_path / "fly_data.hdf5", tmp_path / "fly_gt.hdf5",
+                        T_cam_lidar=T_cam_lidar, voxel=0.0, coarse_step=64)
+    assert seq.num_poses == 6
+    i = 3
+    w = seq.event_window(i)
+    t_us = np.round((ev[:, 2] - t0) * 1e6).astype(np.int64)
+    end = round((pose_ts[i] - t0) * 1e6)
+    sel = (t_us > end - 100_000) & (t_us <= end)
+    np.testing.assert_array_equal(w.t, t_us[sel])
+    np.testing.assert_array_equal(w.x, ev[sel, 0])
+    np.testing.assert_array_equal(w.p, (ev[sel, 3] > 0).astype(np.int8))
+    # map: each scan point through the pose of its own time and the extrinsic
+    ref = []
+    for s, k in ((0, 0), (2, 4)):
+        for q in scans[s][np.isfinite(scans[s, :, 0]), :3]:
+            ref.append((T_world_cam[k] @ T_cam_lidar @ np.r_[q, 1.0])[:3])
+    np.testing.assert_allclose(np.sort(seq.world_map(), 0), np.sort(np.array(ref), 0), atol=1e-5)
+    local = seq.local_map(2)
+    ref_cam = np.array([(np.linalg.inv(T_world_cam[2]) @ np.r_[q, 1])[:3] for q in ref])
+    lidar = ref_cam @ np.linalg.inv(T_cam_lidar)[:3, :3].T + np.linalg.inv(T_cam_lidar)[:3, 3]
+    keep = (lidar[:, 0] > -1) & (lidar[:, 0] < 10) & (lidar[:, 1] > -5) & (lidar[:, 1] < 5)
+    np.testing.assert_allclose(np.sort(local, 0), np.sort(ref_cam[keep], 0), atol=1e-5)
+    seq2 = MVSECSequence(tmp_path / "fly_data.hdf5", tmp_path / "fly_gt.hdf5")
+    with pytest.raises(ValueError, match="extrinsic"):
+        seq2.world_map()
