@@ -1,0 +1,74 @@
+"""Train / test splits (SPEC 1, 5) and the fixed test perturbations.
+
+A sample is identified by (sequence, camera, pose index). Both splits skip ``margin`` (70) pose
+indices at each end of a sequence; training uses every sequence of ``train_sequences`` with every
+camera of ``train_cameras``, testing ``test_sequence`` with ``test_camera``. Test sample k uses row
+k of the perturbation CSV.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+
+class SampleId(NamedTuple):
+    sequence: str
+    camera: str
+    index: int
+
+
+def pose_range(num_poses: int, margin: int, sequence: str = "") -> range:
+    """Pose indices ``margin .. num_poses - margin - 1``; too short a sequence is a ValueError."""
+    if num_poses <= 2 * margin:
+        raise ValueError(f"sequence {sequence!r} has {num_poses} poses, too few for a margin of "
+                         f"{margin} at each end: lower data.margin or use a longer sequence")
+    return range(margin, num_poses - margin)
+
+
+def train_ids(num_poses: dict[str, int], cameras, margin: int) -> list[SampleId]:
+    """Every (sequence, camera, index) of the training split, sequences in the given order."""
+    return [SampleId(s, c, i) for s, n in num_poses.items() for c in cameras
+            for i in pose_range(n, margin, s)]
+
+
+def test_ids(sequence: str, num_poses: int, camera: str, margin: int) -> list[SampleId]:
+    return [SampleId(sequence, camera, i) for i in pose_range(num_poses, margin, sequence)]
+
+
+def test_perturbations(path: str | os.PathLike, n: int, *, seed: int, max_rot_deg: float = 5.0,
+                       max_trans: float = 0.5, max_z: float = 0.1) -> np.ndarray:
+    """(n, 6) [tx, ty, tz, rx, ry, rz] (metres, radians) of a test set, one row per sample.
+
+    A present file must have exactly ``n`` rows (else ValueError); a missing file is generated once
+    from ``seed`` (SPEC 5 distribution) and written atomically, never regenerated silently."""
+    from evloc_jax.geometry import se3
+
+    path = Path(path)
+    if path.exists():
+        params = np.asarray(se3.read_perturbations(path), np.float64)
+        if params.shape != (n, 6):
+            raise ValueError(f"perturbation file {path} has {len(params)} rows, the test set has "
+                             f"{n} samples: use the file made for this test set, or delete it to "
+                             f"generate a new one")
+        return params
+    import jax
+
+    keys = jax.random.split(jax.random.PRNGKey(int(seed)), n)
+    sample = jax.vmap(lambda k: se3.sample_perturbation(k, np.deg2rad(max_rot_deg), max_trans,
+                                                        max_z))
+    params = np.asarray(se3.transform_to_params(sample(keys)), np.float64)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    se3.write_perturbations(path, params)
+    return params
+
+
+def train_perturbation(rng: np.random.Generator, max_rot_deg: float, max_trans: float,
+                       max_z: float) -> np.ndarray:
+    """(6,) [tx, ty, tz, rx, ry, rz] of one training sample from its own rng (SPEC 5 ranges)."""
+    r = np.deg2rad(max_rot_deg)
+    scale = np.array([max_trans, max_trans, min(max_trans, max_z), r, r, r])
+    return rng.uniform(-1.0, 1.0, 6) * scale
