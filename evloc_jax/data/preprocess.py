@@ -1,0 +1,113 @@
+"""``evloc preprocess --config F``: cache event frames and local maps of every sample.
+
+For each (sequence, camera) of the train and test splits of ``[data]``, every pose index of the
+split (margins excluded) gets ``frames_<representation>/<index>.npy`` ((H, W, C) float32,
+normalised) and ``local_map/<index>.npy`` ((N, 3) camera-frame points, float32 or float16) under
+``cache_dir/<sequence>/<camera>/`` (layout: evloc_jax/data/cache.py). Existing files are skipped,
+so an interrupted run resumes; files are written to a temporary name then renamed. Event frames
+go through the batched representation: a chunk of windows is padded to one bucket and the
+representation is jax.vmap-ed over it.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "cache event frames and local maps of the train/test samples (resumable)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="experiment TOML ([data] section)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set data.cache_dir=cache")
+    parser.add_argument("--split", choices=("train", "test", "all"), default="all")
+    parser.add_argument("--map-dtype", choices=("float32", "float16"), default="float32",
+                        help="dtype of cached local maps (float16 halves the disk, as the release)")
+    parser.add_argument("--chunk", type=int, default=8, help="event windows per batched call")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+
+
+def plan(cfg, split: str = "all") -> list[tuple[str, str, range]]:
+    """[(sequence, camera, pose indices)] to preprocess for ``split``."""
+    from evloc_jax.data.samples import open_sequence
+    from evloc_jax.data.splits import pose_range
+
+    jobs = []
+    if split in ("train", "all"):
+        for s in cfg.train_sequences:
+            n = open_sequence(cfg, s).num_poses
+            jobs += [(s, c, pose_range(n, cfg.margin, s)) for c in cfg.train_cameras]
+    if split in ("test", "all") and cfg.test_sequence:
+        n = open_sequence(cfg, cfg.test_sequence).num_poses
+        job = (cfg.test_sequence, cfg.test_camera, pose_range(n, cfg.margin, cfg.test_sequence))
+        if job not in jobs:
+            jobs.append(job)
+    return jobs
+
+
+def preprocess(cfg, *, split: str = "all", map_dtype: str = "float32", chunk: int = 8,
+               progress: bool = True) -> dict:
+    """Fill the cache; returns counts {"frames": written, "maps": written, "skipped": n,
+    "empty_windows": n, "seconds": wall time}."""
+    import time
+
+    import numpy as np
+    from tqdm import tqdm
+
+    from evloc_jax.data import cache
+    from evloc_jax.data.samples import event_frames, open_sequence
+
+    if not cfg.cache_dir:
+        raise ValueError("data.cache_dir is empty: set it in the config (or --set "
+                         "data.cache_dir=DIR) to say where the cache goes")
+    if cfg.representation == "grayscale":
+        raise ValueError("representation 'grayscale' has nothing to preprocess (images are read "
+                         "directly); choose an event representation")
+    rep = cfg.representation
+    jobs = plan(cfg, split)
+    total = sum(len(r) for *_, r in jobs)
+    stats = {"frames": 0, "maps": 0, "skipped": 0, "empty_windows": 0}
+    t0 = time.perf_counter()
+    bar = tqdm(total=total, desc="preprocess", unit="pose", disable=not progress)
+    for seq_name, cam, indices in jobs:
+        seq = open_sequence(cfg, seq_name)
+        calib = seq.calib(cam)
+        fpath = lambda i: cache.item_path(cfg.cache_dir, seq_name, cam, f"frames_{rep}", i)  # noqa: E731
+        mpath = lambda i: cache.item_path(cfg.cache_dir, seq_name, cam, "local_map", i)  # noqa: E731
+        todo = []
+        for i in indices:
+            if fpath(i).exists() and mpath(i).exists():
+                stats["skipped"] += 1
+                bar.update(1)
+            else:
+                todo.append(i)
+        for k in range(0, len(todo), chunk):
+            part = todo[k:k + chunk]
+            need = [i for i in part if not fpath(i).exists()]
+            if need:
+                windows = [seq.event_window(i, cam) for i in need]
+                stats["empty_windows"] += sum(len(w.t) == 0 for w in windows)
+                frames = event_frames(windows, rep, calib.height, calib.width, chunk=chunk)
+                for i, f in zip(need, frames):
+                    cache.save_atomic(fpath(i), f.astype(np.float32))
+                    stats["frames"] += 1
+            for i in part:
+                if not mpath(i).exists():
+                    cache.save_atomic(mpath(i), seq.local_map(i, cam).astype(map_dtype))
+                    stats["maps"] += 1
+            bar.update(len(part))
+    bar.close()
+    stats["seconds"] = time.perf_counter() - t0
+    return stats
+
+
+def run(args: argparse.Namespace) -> int:
+    from evloc_jax.config import load_config
+
+    cfg = load_config(args.config, overrides=list(args.set)).data
+    stats = preprocess(cfg, split=args.split, map_dtype=args.map_dtype, chunk=args.chunk,
+                       progress=not args.no_progress)
+    print(f"preprocess: {stats['frames']} frames and {stats['maps']} local maps written, "
+          f"{stats['skipped']} poses already cached, {stats['empty_windows']} empty windows, "
+          f"{stats['seconds']:.1f} s -> {cfg.cache_dir}")
+    return 0

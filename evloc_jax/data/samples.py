@@ -1,0 +1,284 @@
+"""Sample assembly (SPEC 1, 4-7): event frame + depth input + target flow + mask + intrinsics.
+
+:func:`assemble` is the pure part (arrays in, arrays out): augment at full resolution (mirror,
+then rotation), compute the initial-pose filtered depth and the target flow at full resolution
+with ``geometry.flow_target.target_flow`` (so the occlusion filter sees the neighbours outside the
+crop, as in the release), then crop everything and move the principal point by the offset.
+:class:`SampleSource` reads a split of a dataset (M3ED layout or MVSEC) through the readers and
+the cache, and is the source of the input pipeline.
+
+A view whose initial-pose depth input is empty inside the crop raises :class:`EmptyViewError`
+from :func:`assemble`; the source turns it into a flagged sample (``view_ok`` False, mask all
+False) so that training skips it through the mask and evaluation counts it.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+
+from evloc_jax.data import augment, cache
+from evloc_jax.data.pipeline import sample_rng
+from evloc_jax.data.splits import (SampleId, test_ids, test_perturbations, train_ids,
+                                   train_perturbation)
+
+
+class EmptyViewError(ValueError):
+    """No map point is visible from the initial pose inside the crop: a skippable sample."""
+
+
+def points_bucket(n: int, minimum: int = 1024) -> int:
+    """Padded point count (a power of two >= n, >= minimum) so one compilation serves many maps."""
+    return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
+
+
+@functools.lru_cache(maxsize=None)
+def _target_flow_jit():
+    import jax
+
+    from evloc_jax.geometry.flow_target import target_flow
+
+    return jax.jit(target_flow, static_argnames=("height", "width", "kernel", "threshold",
+                                                 "max_flow"))
+
+
+def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop, offset,
+             do_mirror: bool = False, angle: float = 0.0, max_depth: float = 10.0,
+             kernel: int = 5, threshold: float = 3.0) -> dict[str, np.ndarray]:
+    """One sample from full-resolution inputs.
+
+    Args:
+      frame: (H, W, C) float32 event frame (or grayscale), in [0, 1].
+      points: (N, 3) local map in the true camera frame, metres.
+      intr: [fx, fy, cx, cy] of the full-resolution camera, pixels.
+      S: (4, 4) perturbation (initial camera -> true camera; X_init = S^-1 X_true).
+      crop: (h, w); offset: (top, left) of the crop.
+      do_mirror, angle: augmentation (mirror first, then rotation by ``angle`` radians about z).
+    Returns: events (h, w, C) float32, depth (h, w, 1) float32 = filtered depth / max_depth, flow
+      (h, w, 2) float32 pixels, mask (h, w) bool, intrinsics (4,) float32 crop-adjusted (after
+      augmentation), perturbation (4, 4) float32.
+    Raises: EmptyViewError when the depth input is empty inside the crop.
+    """
+    from evloc_jax.geometry.camera import Intrinsics
+
+    frame = np.asarray(frame, np.float32)
+    height, width = frame.shape[:2]
+    intr = np.asarray(intr, np.float64)
+    if do_mirror:
+        frame, points, intr = augment.mirror(frame, points, intr)
+    frame, points, intr = augment.rotate(frame, points, intr, angle)
+    n = len(points)
+    m = points_bucket(n)
+    pts = np.zeros((m, 3), np.float32)
+    pts[:n] = points
+    valid = np.arange(m) < n
+    ft = _target_flow_jit()(pts, valid, np.asarray(S, np.float32), Intrinsics(*intr.astype(np.float32)),
+                            height=height, width=width, kernel=kernel, threshold=float(threshold))
+    top, left = int(offset[0]), int(offset[1])
+    ch, cw = int(crop[0]), int(crop[1])
+    rows, cols = slice(top, top + ch), slice(left, left + cw)
+    depth = np.asarray(ft.depth)[rows, cols]
+    if not (depth > 0).any():
+        raise EmptyViewError(f"no map point is visible from the initial pose inside the "
+                             f"{ch}x{cw} crop ({n} points in the local map)")
+    fx, fy, cx, cy = intr
+    return {
+        "events": np.ascontiguousarray(frame[rows, cols]),
+        "depth": (depth / np.float32(max_depth)).astype(np.float32)[..., None],
+        "flow": np.asarray(ft.flow, np.float32)[rows, cols],
+        "mask": np.asarray(ft.mask, bool)[rows, cols],
+        "intrinsics": np.array([fx, fy, cx - left, cy - top], np.float32),
+        "perturbation": np.asarray(S, np.float32),
+    }
+
+
+@functools.lru_cache(maxsize=None)
+def _batched_representation(name: str, height: int, width: int):
+    import jax
+
+    from evloc_jax.events.normalize import normalize
+    from evloc_jax.events.registry import get_representation
+
+    fn = get_representation(name).fn
+
+    def one(x, y, t, p, valid, t_origin):
+        return fn(x, y, t, p, height=height, width=width, valid=valid, t_origin=t_origin)
+
+    return jax.jit(lambda *a: normalize(jax.vmap(one)(*a)))
+
+
+def event_frames(windows, representation: str, height: int, width: int, *,
+                 chunk: int | None = None) -> np.ndarray:
+    """(B, H, W, C) float32 normalised frames of B event windows in one batched call.
+
+    Every window is padded to the bucket of the largest one (times relative to its own window
+    start ``t_start``), the batch is padded to ``chunk`` windows with empty ones (so one
+    compilation serves every chunk of a bucket), and the representation is jax.vmap-ed over it."""
+    from evloc_jax.events.windows import bucket_size, pad_events
+
+    windows = list(windows)
+    b = len(windows)
+    chunk = max(b, chunk or b)
+    size = bucket_size(max(len(w.t) for w in windows))
+    pads = [pad_events(w.x, w.y, w.t, w.p, size, t_start=w.t_start) for w in windows]
+    empty = pad_events(np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0, np.int64),
+                       np.zeros(0, np.int32), size, t_start=0)
+    pads += [empty] * (chunk - b)
+    args = [np.stack([getattr(pw, k) for pw in pads]) for k in ("x", "y", "t", "p", "valid")]
+    t_origin = np.array([pw.t_origin for pw in pads], np.float32)
+    frames = _batched_representation(representation, int(height), int(width))(*args, t_origin)
+    return np.asarray(frames)[:b]
+
+
+def event_frame(window, representation: str, height: int, width: int) -> tuple[np.ndarray, bool]:
+    """(H, W, C) float32 normalised frame of one event window (the same computation as the
+    batched preprocessing), and whether the window was empty (valid: an all-zero frame, flagged)."""
+    if len(window.t) == 0:
+        from evloc_jax.events.registry import get_representation
+
+        return np.zeros((height, width, get_representation(representation).channels),
+                        np.float32), True
+    return event_frames([window], representation, height, width)[0], False
+
+
+def open_sequence(cfg, name: str):
+    """The reader of one sequence of ``cfg`` (a DataConfig or an object with the same fields)."""
+    root = Path(cfg.root)
+    if cfg.dataset == "m3ed":
+        from evloc_jax.data.m3ed import M3EDSequence
+
+        return M3EDSequence(root, name, window_us=cfg.window_us, local_map_x=cfg.local_map_x,
+                            local_map_y=cfg.local_map_y)
+    if cfg.dataset == "mvsec":
+        from evloc_jax.data.mvsec import MVSECSequence
+
+        yaml = root / f"{name}_calib.yaml"
+        return MVSECSequence(root / f"{name}_data.hdf5", root / f"{name}_gt.hdf5",
+                             calib=yaml if yaml.exists() else None, window_us=cfg.window_us,
+                             local_map_x=cfg.local_map_x, local_map_y=cfg.local_map_y)
+    raise ValueError(f"data.dataset must be 'm3ed' or 'mvsec', got {cfg.dataset!r}")
+
+
+def perturbation_path(cfg) -> Path:
+    """The test perturbation CSV: ``data.test_perturbations``, or when that is empty
+    ``<cache_dir or root>/<test_sequence>_<camera>_init_poses_seed<seed>_<rot>_<trans>.csv``
+    (generated once from ``perturbation_seed`` and kept)."""
+    if cfg.test_perturbations:
+        return Path(cfg.test_perturbations)
+    folder = Path(cfg.cache_dir or cfg.root)
+    return folder / (f"{cfg.test_sequence}_{cfg.test_camera}_init_poses_seed{cfg.perturbation_seed}"
+                     f"_{cfg.max_rot_deg:.2f}_{cfg.max_trans:.2f}.csv")
+
+
+class SampleSource:
+    """The samples of one split ("train" | "test") of ``cfg`` for :class:`pipeline.Loader`.
+
+    Training: perturbation, crop offset, mirror and rotation from the sample's rng. Test: row k of
+    the perturbation CSV, centred crop, no augmentation. Cached event frames and local maps
+    (``evloc preprocess``) are used when present in ``cfg.cache_dir``.
+    Extra keys per sample: sample_id, sequence_id (index into ``self.sequences``), camera_id (0 left,
+    1 right), pose_index, n_events, events_empty, view_ok.
+    """
+
+    def __init__(self, cfg, split: str):
+        if split not in ("train", "test"):
+            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        self.cfg, self.split = cfg, split
+        self.sequences = list(cfg.train_sequences) if split == "train" else [cfg.test_sequence]
+        self._readers = {}
+        counts = {s: self.reader(s).num_poses for s in self.sequences}
+        if split == "train":
+            self.ids = train_ids(counts, list(cfg.train_cameras), cfg.margin)
+            self.perturbations = None
+        else:
+            s = cfg.test_sequence
+            self.ids = test_ids(s, counts[s], cfg.test_camera, cfg.margin)
+            self.perturbations = test_perturbations(
+                perturbation_path(cfg), len(self.ids), seed=cfg.perturbation_seed,
+                max_rot_deg=cfg.max_rot_deg, max_trans=cfg.max_trans, max_z=cfg.max_z)
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_readers"] = {}
+        return state
+
+    def reader(self, name: str):
+        if name not in self._readers:
+            self._readers[name] = open_sequence(self.cfg, name)
+        return self._readers[name]
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def inputs(self, sid: SampleId):
+        """Full-resolution (frame, points, intrinsics, n_events, empty) of one sample id."""
+        cfg, seq = self.cfg, self.reader(sid.sequence)
+        calib = seq.calib(sid.camera)
+        rep = cfg.representation
+        cache_dir = getattr(cfg, "cache_dir", None)
+        frame_path = map_path = None
+        if cache_dir:
+            frame_path = cache.item_path(cache_dir, sid.sequence, sid.camera, f"frames_{rep}",
+                                         sid.index)
+            map_path = cache.item_path(cache_dir, sid.sequence, sid.camera, "local_map", sid.index)
+        n_events = -1
+        if rep == "grayscale":
+            import cv2
+
+            img = seq.grayscale(sid.index)
+            if img.shape != (calib.height, calib.width):
+                img = cv2.resize(img, (calib.width, calib.height), interpolation=cv2.INTER_AREA)
+            frame, empty = (img.astype(np.float32) / 255.0)[..., None], False
+        elif frame_path is not None and frame_path.exists():
+            frame = cache.load(frame_path)
+            empty = not frame.any()
+        else:
+            window = seq.event_window(sid.index, sid.camera)
+            n_events = len(window.t)
+            frame, empty = event_frame(window, rep, calib.height, calib.width)
+        if map_path is not None and map_path.exists():
+            points = cache.load(map_path).astype(np.float32)
+        else:
+            points = seq.local_map(sid.index, sid.camera)
+        return frame, points, calib.intrinsics, n_events, empty
+
+    def get(self, k: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        cfg, sid = self.cfg, self.ids[k]
+        from evloc_jax.geometry.se3 import params_to_transform
+
+        frame, points, intr, n_events, empty = self.inputs(sid)
+        h, w = frame.shape[:2]
+        if self.split == "train":
+            params = train_perturbation(rng, cfg.max_rot_deg, cfg.max_trans, cfg.max_z)
+            offset = augment.crop_offset(h, w, cfg.crop, rng)
+            do_mirror, angle = (augment.draw(rng, cfg.mirror_p, cfg.rotate_deg) if cfg.augment
+                                else (False, 0.0))
+        else:
+            params = self.perturbations[k]
+            offset = augment.crop_offset(h, w, cfg.crop, None)
+            do_mirror, angle = False, 0.0
+        S = np.asarray(params_to_transform(np.asarray(params, np.float32)), np.float32)
+        try:
+            out = assemble(frame, points, intr, S, crop=cfg.crop, offset=offset,
+                           do_mirror=do_mirror, angle=angle, max_depth=cfg.max_depth,
+                           kernel=cfg.occlusion_kernel, threshold=cfg.occlusion_threshold)
+            view_ok = True
+        except EmptyViewError:
+            ch, cw = cfg.crop
+            out = {"events": np.zeros((ch, cw, frame.shape[-1]), np.float32),
+                   "depth": np.zeros((ch, cw, 1), np.float32),
+                   "flow": np.zeros((ch, cw, 2), np.float32), "mask": np.zeros((ch, cw), bool),
+                   "intrinsics": np.zeros(4, np.float32), "perturbation": S}
+            view_ok = False
+        out.update(sample_id=np.int64(k), sequence_id=np.int64(self.sequences.index(sid.sequence)),
+                   camera_id=np.int64(0 if sid.camera == "left" else 1),
+                   pose_index=np.int64(sid.index), n_events=np.int64(n_events),
+                   events_empty=np.bool_(empty), view_ok=np.bool_(view_ok))
+        return out
+
+    def sample(self, k: int, epoch: int = 0, seed: int | None = None) -> dict[str, np.ndarray]:
+        """Sample k as the pipeline would deliver it in ``epoch`` (seed: cfg.shuffle_seed)."""
+        seed = self.cfg.shuffle_seed if seed is None else seed
+        return self.get(k, sample_rng(seed, epoch, k))
