@@ -1,0 +1,40 @@
+"""`evloc preprocess`: cached frames and maps, resumable, atomic, batched."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evloc_jax.data import cache
+from evloc_jax.data.m3ed import M3EDSequence
+from evloc_jax.data.preprocess import preprocess
+from test_data_samples import _cfg
+from test_data_readers import write_tiny_m3ed
+
+
+def _count_frame(w, h, wd):
+    """Plain-numpy event count per pixel and polarity (channel 0 = positive, as the release's
+    frames), normalised by its max."""
+    f = np.zeros((h, wd, 2), np.float32)
+    np.add.at(f, (w.y, w.x, 1 - w.p.astype(int)), 1.0)
+    return f / f.max() if f.max() > 0 else f
+
+
+def test_preprocess_writes_resumes_and_matches(tmp_path):
+    root = tmp_path / "data"
+    root.mkdir()
+    write_tiny_m3ed(root)
+    cfg = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=2)
+    stats = preprocess(cfg, chunk=4, progress=False)
+    assert stats["frames"] == 6 and stats["maps"] == 6 and stats["skipped"] == 0
+    seq = M3EDSequence(root, "tiny")
+    for i in range(2, 8):
+        frame = cache.load(cache.item_path(cfg.cache_dir, "tiny", "left", "frames_count", i))
+        np.testing.assert_allclose(frame, _count_frame(seq.event_window(i), 48, 64), rtol=1e-6)
+        m = cache.load(cache.item_path(cfg.cache_dir, "tiny", "left", "local_map", i))
+        np.testing.assert_array_equal(m, seq.local_map(i))
+    victim = cache.item_path(cfg.cache_dir, "tiny", "left", "frames_count", 5)
+    victim.unlink()
+    stats = preprocess(cfg, chunk=4, progress=False)
+    assert stats["frames"] == 1 and stats["maps"] == 0 and stats["skipped"] == 5
+    assert victim.exists()
+    assert not list((tmp_path / "cache").rglob("*.tmp*"))

@@ -1,0 +1,190 @@
+"""Sample assembly: augmentation consistency, crop, splits, perturbation CSVs, bad views."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from evloc_jax.data import augment
+from evloc_jax.data.samples import EmptyViewError, SampleSource, assemble
+from evloc_jax.data.splits import pose_range, test_perturbations, train_ids
+
+H, W = 40, 64
+
+
+def _points(n=1500, seed=0):
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(2.0, 6.0, n)
+    x = rng.uniform(-0.6, 0.6, n) * z
+    y = rng.uniform(-0.4, 0.4, n) * z
+    return np.stack([x, y, z], 1).astype(np.float32)
+
+
+def _S(params):
+    from evloc_jax.geometry.se3 import params_to_transform
+
+    return np.asarray(params_to_transform(np.asarray(params, np.float32)), np.float32)
+
+
+def _project(P, intr):
+    fx, fy, cx, cy = intr
+    return fx * P[:, 0] / P[:, 2] + cx, fy * P[:, 1] / P[:, 2] + cy
+
+
+def _splat(P, intr):
+    """1 at the truncated pixel of every point in front (SPEC 4 pixel rule), (H, W, 1)."""
+    u, v = _project(P, intr)
+    ok = (P[:, 2] > 0) & (u >= 0.1) & (u < W) & (v >= 0.1) & (v < H)
+    img = np.zeros((H, W, 1), np.float32)
+    img[v[ok].astype(int), u[ok].astype(int), 0] = 1.0
+    return img
+
+
+def test_mirrored_rotated_sample_is_consistent():
+    from evloc_jax.geometry.camera import Intrinsics
+    from evloc_jax.geometry.flow_target import target_flow
+
+    pts = _points()
+    intr = np.array([50.0, 45.0, 31.3, 19.7])
+    S = _S([0.05, -0.03, 0.02, 0.01, -0.02, 0.015])
+    angle, crop, off = 0.06, (32, 48), (3, 5)
+    frame = np.random.default_rng(1).uniform(size=(H, W, 2)).astype(np.float32)
+    s = assemble(frame, pts, intr, S, crop=crop, offset=off, do_mirror=True, angle=angle)
+    # by hand: mirror (x -> -x, cx -> W - cx), then rotate about z; intrinsics then crop
+    c, sn = np.cos(angle), np.sin(angle)
+    Rz = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]])
+    P = (pts.astype(np.float64) * [-1, 1, 1]) @ Rz.T
+    intr_aug = np.array([50.0, 45.0, W - 31.3, 19.7])
+    np.testing.assert_allclose(s["intrinsics"], [50, 45, W - 31.3 - 5, 19.7 - 3], rtol=1e-6)
+    ref = target_flow(P.astype(np.float32), np.ones(len(P), bool), S,
+                      Intrinsics(*intr_aug.astype(np.float32)), H, W)
+    rows, cols = slice(3, 35), slice(5, 53)
+    np.testing.assert_allclose(s["depth"][..., 0], np.asarray(ref.depth)[rows, cols] / 10.0,
+                               rtol=1e-6)
+    np.testing.assert_allclose(s["flow"], np.asarray(ref.flow)[rows, cols], atol=1e-5)
+    np.testing.assert_array_equal(s["mask"], np.asarray(ref.mask)[rows, cols])
+    assert s["mask"].sum() > 50
+    # independent of the geometry code: each depth pixel is the nearest point of the hand-
+    # transformed map, seen from the initial pose (X_init = S^-1 X), at its truncated pixel
+    Si = np.linalg.inv(S.astype(np.float64))
+    Pi = P @ Si[:3, :3].T + Si[:3, 3]
+    u, v = _project(Pi, intr_aug)
+    for r, q in zip(*np.nonzero(s["depth"][..., 0])):
+        at = (Pi[:, 2] > 0) & (u.astype(int) == q + 5) & (v.astype(int) == r + 3) & (u >= 0.1) & (v >= 0.1)
+        assert at.any()
+        np.testing.assert_allclose(s["depth"][r, q, 0] * 10.0, Pi[at, 2].min(), rtol=1e-5)
+        # the flow of a masked pixel is where that point lands in the true (augmented) image
+        if s["mask"][r, q]:
+            k = np.flatnonzero(at)[np.argmin(Pi[at, 2])]
+            ut, vt = _project(P[k:k + 1], intr_aug)
+            np.testing.assert_allclose(s["flow"][r, q], [int(ut[0]) - (q + 5), int(vt[0]) - (r + 3)],
+                                       atol=1e-5)
+
+
+@pytest.mark.parametrize("do_mirror, angle, fx, fy", [(True, 0.0, 50.0, 45.0),
+                                                       (False, 0.2, 60.0, 30.0),
+                                                       (True, -0.15, 40.0, 55.0)])
+def test_event_frame_moves_with_the_points(do_mirror, angle, fx, fy):
+    """An image of the points, augmented as an image, equals the image of the augmented points
+    (exactly for the mirror; within the 1-pixel rounding of nearest-neighbour warping)."""
+    pts = _points(60, seed=4)
+    intr = np.array([fx, fy, 30.6, 21.2])
+    frame = _splat(pts, intr)
+    f2, p2, i2 = frame, pts, intr
+    if do_mirror:
+        f2, p2, i2 = augment.mirror(f2, p2, i2)
+    f2, p2, i2 = augment.rotate(f2, p2, i2, angle)
+    expect = _splat(p2, i2)[..., 0]
+    got = f2[..., 0]
+    if angle == 0.0:
+        np.testing.assert_array_equal(got, expect)
+        return
+    border = 3  # points rotated out of / into the image near the border differ
+    for a, b in ((expect, got), (got, expect)):
+        for r, q in zip(*np.nonzero(a)):
+            if border <= r < H - border and border <= q < W - border:
+                assert b[max(r - 1, 0):r + 2, max(q - 1, 0):q + 2].any(), (r, q)
+
+
+def test_crop_offsets():
+    assert augment.crop_offset(720, 1280, (600, 960), None) == (60, 160)
+    rng = np.random.default_rng(0)
+    offs = {augment.crop_offset(720, 1280, (600, 960), rng) for _ in range(200)}
+    assert all(0 <= t <= 120 and 0 <= le <= 320 for t, le in offs) and len(offs) > 150
+    with pytest.raises(ValueError, match="larger than the image"):
+        augment.crop_offset(40, 64, (48, 64), None)
+
+
+def test_empty_view_is_a_clear_skippable_error():
+    pts = _points(100) * np.array([1, 1, -1], np.float32)  # all behind the camera
+    with pytest.raises(EmptyViewError, match="no map point is visible"):
+        assemble(np.zeros((H, W, 2), np.float32), pts, [50, 50, 32, 20], np.eye(4, dtype=np.float32),
+                 crop=(32, 48), offset=(4, 8))
+    assert issubclass(EmptyViewError, ValueError)
+
+
+def test_splits_and_margins():
+    assert pose_range(560, 70) == range(70, 490) and len(pose_range(560, 70)) == 420
+    ids = train_ids({"a": 150, "b": 145}, ["left", "right"], 70)
+    assert len(ids) == 2 * 10 + 2 * 5 and ids[0] == ("a", "left", 70) and ids[-1] == ("b", "right", 74)
+    with pytest.raises(ValueError, match="too few for a margin"):
+        pose_range(140, 70, "short")
+
+
+def test_authors_csv_and_generated_file(shared_file, tmp_path):
+    path = shared_file("data/init_poses/m3ed_falcon_indoor_flight_3_5.00_0.50.csv")
+    params = test_perturbations(path, 420, seed=0)
+    assert params.shape == (420, 6)
+    first = [float(v) for v in path.read_text().splitlines()[1].split(",")[1:]]
+    np.testing.assert_array_equal(params[0], first)
+    with pytest.raises(ValueError, match="has 420 rows, the test set has 421"):
+        test_perturbations(path, 421, seed=0)
+    # round trip through write and read
+    from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
+
+    write_perturbations(tmp_path / "copy.csv", params)
+    np.testing.assert_array_equal(read_perturbations(tmp_path / "copy.csv"), params)
+    # a missing file is generated once from the seed, in the SPEC 5 ranges, and then kept
+    new = tmp_path / "gen.csv"
+    a = test_perturbations(new, 50, seed=3)
+    assert new.exists() and a.shape == (50, 6)
+    assert np.abs(a[:, :2]).max() <= 0.5 and np.abs(a[:, 2]).max() <= 0.1
+    assert np.abs(a[:, 3:]).max() <= np.deg2rad(5.0) + 1e-6
+    np.testing.assert_array_equal(test_perturbations(new, 50, seed=99), a)  # not regenerated
+    b = test_perturbations(tmp_path / "gen2.csv", 50, seed=3)
+    np.testing.assert_allclose(b, a)
+
+
+def _cfg(root, **kw):
+    base = dict(dataset="m3ed", root=str(root), train_sequences=("tiny",),
+                train_cameras=("left", "right"), test_sequence="tiny", test_camera="left",
+                test_perturbations="", perturbation_seed=0, max_rot_deg=5.0, max_trans=0.5,
+                max_z=0.1, margin=2, window_us=100_000, crop=(32, 48), local_map_x=(-1.0, 10.0),
+                local_map_y=(-5.0, 5.0), max_depth=10.0, occlusion_kernel=5,
+                occlusion_threshold=3.0, representation="count", augment=True, mirror_p=0.5,
+                rotate_deg=5.0, cache_dir="", batch_size=2, num_workers=0, shuffle_seed=0)
+    base.update(kw)
+    return SimpleNamespace(**base)
+
+
+def test_source_on_a_tiny_m3ed_file(tmp_path):
+    from test_data_readers import write_tiny_m3ed
+
+    write_tiny_m3ed(tmp_path)
+    test = SampleSource(_cfg(tmp_path), "test")
+    assert len(test) == 6 and test.perturbations.shape == (6, 6)
+    assert (tmp_path / "tiny_left_init_poses_seed0_5.00_0.50.csv").exists()
+    s = test.sample(0)
+    assert s["events"].shape == (32, 48, 2) and s["depth"].shape == (32, 48, 1)
+    assert s["flow"].shape == (32, 48, 2) and s["mask"].shape == (32, 48)
+    assert int(s["pose_index"]) == 2 and int(s["n_events"]) > 0 and not s["events_empty"]
+    # test samples are centred and unaugmented: intrinsics = calib minus (8, 8)
+    np.testing.assert_allclose(s["intrinsics"], [50, 51, 24, 16])
+    train = SampleSource(_cfg(tmp_path), "train")
+    assert len(train) == 12
+    a, b = train.sample(3, epoch=1), train.sample(3, epoch=1)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    c = train.sample(3, epoch=2)
+    assert not np.array_equal(a["perturbation"], c["perturbation"])
