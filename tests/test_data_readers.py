@@ -241,3 +241,25 @@ def test_mvsec_events_poses_map(tmp_path):
     seq2 = MVSECSequence(tmp_path / "fly_data.hdf5", tmp_path / "fly_gt.hdf5")
     with pytest.raises(ValueError, match="extrinsic"):
         seq2.world_map()
+
+
+def test_mvsec_undistortion_round_trip():
+    import cv2
+
+    from evloc_jax.data.mvsec import DEFAULT_DISTORTION, DEFAULT_INTRINSICS, undistort_events
+
+    fx, fy, cx, cy = DEFAULT_INTRINSICS
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    rng = np.random.default_rng(5)
+    und = rng.uniform([40, 30], [300, 230], (50, 2))
+    norm = np.stack([(und[:, 0] - cx) / fx, (und[:, 1] - cy) / fy], 1).reshape(-1, 1, 2)
+    dist = cv2.fisheye.distortPoints(norm, K, np.asarray(DEFAULT_DISTORTION)).reshape(-1, 2)
+    back = undistort_events(dist, DEFAULT_INTRINSICS, DEFAULT_DISTORTION, "equidistant")
+    np.testing.assert_allclose(back, und, atol=1e-3)
+
+
+def test_m3ed_empty_window(tmp_path):
+    write_tiny_m3ed(tmp_path, n_events=20)
+    seq = M3EDSequence(tmp_path, "tiny")
+    w = seq.events_between(2_000_000, 2_100_000)  # after the last event
+    assert len(w.t) == 0 and w.x.dtype == np.int32 and w.t.dtype == np.int64

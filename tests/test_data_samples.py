@@ -101,11 +101,26 @@ def test_event_frame_moves_with_the_points(do_mirror, angle, fx, fy):
     if angle == 0.0:
         np.testing.assert_array_equal(got, expect)
         return
-    border = 3  # points rotated out of / into the image near the border differ
-    for a, b in ((expect, got), (got, expect)):
-        for r, q in zip(*np.nonzero(a)):
-            if border <= r < H - border and border <= q < W - border:
-                assert b[max(r - 1, 0):r + 2, max(q - 1, 0):q + 2].any(), (r, q)
+    # every lit pixel of the warped frame is the image of a point within 1 px (nothing spurious)
+    for r, q in zip(*np.nonzero(got)):
+        assert expect[max(r - 1, 0):r + 2, max(q - 1, 0):q + 2].any(), (r, q)
+    # and most points that were in the source frame are found within 1 px (nearest-neighbour
+    # sampling can miss an isolated pixel whose stretched pre-image holds no pixel centre)
+    u, v = _project(pts.astype(np.float64), intr)
+    u2, v2 = _project(p2.astype(np.float64), i2)
+    ok = (u >= 0.1) & (u < W) & (v >= 0.1) & (v < H) & (u2 >= 0.1) & (u2 < W) & (v2 >= 0.1) & (v2 < H)
+    found = [got[max(int(b) - 1, 0):int(b) + 2, max(int(a) - 1, 0):int(a) + 2].any()
+             for a, b in zip(u2[ok], v2[ok])]
+    assert np.mean(found) >= 0.8, np.mean(found)
+    # a plain rotation about the principal point (ignoring fx != fy) would be off by pixels
+    if fx != fy:
+        naive = augment.warp_frame(frame, np.concatenate(
+            [augment.rot_z(angle)[:2, :2], np.zeros((2, 1))], 1) @ np.array(
+            [[1, 0, -i2[2] + 0.5], [0, 1, -i2[3] + 0.5], [0, 0, 1]]) + np.array(
+            [[0, 0, i2[2] - 0.5], [0, 0, i2[3] - 0.5]]))[..., 0]
+        hit = [naive[max(int(b) - 1, 0):int(b) + 2, max(int(a) - 1, 0):int(a) + 2].any()
+               for a, b in zip(u2[ok], v2[ok])]
+        assert np.mean(hit) < 0.6, np.mean(hit)
 
 
 def test_crop_offsets():
