@@ -71,8 +71,8 @@ def test_pad_and_mask_last_batch():
     lo = Loader(_source(11), 4, seed=0, shuffle=False, drop_remainder=False)
     batches = list(lo.epoch_batches())
     assert len(batches) == 3 and lo.epoch == 1
-    np.testing.assert_array_equal(batches[-1]["valid"], [True, True, True, False])
-    np.testing.assert_array_equal(np.concatenate([b["index"][b["valid"]] for b in batches]),
+    np.testing.assert_array_equal(batches[-1]["batch_valid"], [True, True, True, False])
+    np.testing.assert_array_equal(np.concatenate([b["index"][b["batch_valid"]] for b in batches]),
                                   np.arange(11))
     with pytest.raises(ValueError, match="fewer than one batch"):
         Loader(_source(2), 4)

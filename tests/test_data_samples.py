@@ -58,29 +58,37 @@ def test_mirrored_rotated_sample_is_consistent():
     P = (pts.astype(np.float64) * [-1, 1, 1]) @ Rz.T
     intr_aug = np.array([50.0, 45.0, W - 31.3, 19.7])
     np.testing.assert_allclose(s["intrinsics"], [50, 45, W - 31.3 - 5, 19.7 - 3], rtol=1e-6)
+    intr_crop = intr_aug - [0, 0, 5, 3]
     ref = target_flow(P.astype(np.float32), np.ones(len(P), bool), S,
-                      Intrinsics(*intr_aug.astype(np.float32)), H, W)
-    rows, cols = slice(3, 35), slice(5, 53)
-    np.testing.assert_allclose(s["depth"][..., 0], np.asarray(ref.depth)[rows, cols] / 10.0,
-                               rtol=1e-6)
-    np.testing.assert_allclose(s["flow"], np.asarray(ref.flow)[rows, cols], atol=1e-5)
-    np.testing.assert_array_equal(s["mask"], np.asarray(ref.mask)[rows, cols])
+                      Intrinsics(*intr_crop.astype(np.float32)), 32, 48)
+    np.testing.assert_allclose(s["depth"][..., 0], np.asarray(ref.depth) / 10.0, rtol=1e-6)
+    np.testing.assert_allclose(s["flow"], np.asarray(ref.flow), atol=1e-5)
+    np.testing.assert_array_equal(s["mask"], np.asarray(ref.mask))
+    # the event frame is the augmented frame, cropped
+    exp_frame = augment.warp_frame(frame[:, ::-1], augment.rotation_affine(intr_aug, angle))
+    np.testing.assert_array_equal(s["events"], exp_frame[3:35, 5:53])
     assert s["mask"].sum() > 50
     # independent of the geometry code: each depth pixel is the nearest point of the hand-
     # transformed map, seen from the initial pose (X_init = S^-1 X), at its truncated pixel
     Si = np.linalg.inv(S.astype(np.float64))
     Pi = P @ Si[:3, :3].T + Si[:3, 3]
-    u, v = _project(Pi, intr_aug)
+    u, v = _project(Pi, intr_crop)
     for r, q in zip(*np.nonzero(s["depth"][..., 0])):
-        at = (Pi[:, 2] > 0) & (u.astype(int) == q + 5) & (v.astype(int) == r + 3) & (u >= 0.1) & (v >= 0.1)
+        at = (Pi[:, 2] > 0) & (u.astype(int) == q) & (v.astype(int) == r) & (u >= 0.1) & (v >= 0.1)
         assert at.any()
         np.testing.assert_allclose(s["depth"][r, q, 0] * 10.0, Pi[at, 2].min(), rtol=1e-5)
         # the flow of a masked pixel is where that point lands in the true (augmented) image
         if s["mask"][r, q]:
             k = np.flatnonzero(at)[np.argmin(Pi[at, 2])]
-            ut, vt = _project(P[k:k + 1], intr_aug)
-            np.testing.assert_allclose(s["flow"][r, q], [int(ut[0]) - (q + 5), int(vt[0]) - (r + 3)],
-                                       atol=1e-5)
+            ut, vt = _project(P[k:k + 1], intr_crop)
+            np.testing.assert_allclose(s["flow"][r, q], [int(ut[0]) - q, int(vt[0]) - r], atol=1e-5)
+    # with points_size the augmented points come along, padded, for the OAM
+    s2 = assemble(frame, pts, intr, S, crop=crop, offset=off, do_mirror=True, angle=angle,
+                  points_size=2048)
+    assert s2["points"].shape == (2048, 3) and s2["valid"].sum() == len(pts)
+    np.testing.assert_allclose(s2["points"][s2["valid"]], P, atol=1e-5)
+    with pytest.raises(ValueError, match="raise points_size"):
+        assemble(frame, pts, intr, S, crop=crop, offset=off, points_size=100)
 
 
 @pytest.mark.parametrize("do_mirror, angle, fx, fy", [(True, 0.0, 50.0, 45.0),

@@ -5,7 +5,7 @@
 - Randomness of one sample (augmentation, training perturbation) comes from
   ``sample_rng(seed, epoch, index)``, so it does not depend on which worker reads it, or when.
 - Batches have a fixed shape: with ``drop_remainder`` the last partial batch of an epoch is dropped;
-  without it, it is padded by repeating samples of the epoch and ``batch["valid"]`` is False there.
+  without it, it is padded by repeating samples of the epoch and ``batch["batch_valid"]`` is False there.
 - Workers: threads or (spawned) processes; results are collected in submission order, so the
   batches do not depend on the number of workers or on scheduling.
 - State: ``loader.state()`` is a JSON-able dict ``{"epoch", "position", "seed", "num_samples",
@@ -94,7 +94,7 @@ class Loader:
       batch_size: samples per batch.
       seed: order and per-sample randomness.
       shuffle: permute per epoch (training) or keep 0..n-1 (evaluation).
-      drop_remainder: drop the last partial batch (training) or pad it with ``valid`` False.
+      drop_remainder: drop the last partial batch (training) or pad it with ``batch_valid`` False.
       num_workers: 0 reads in this thread; >0 uses a pool of that size.
       worker: "thread" or "process" (spawned processes; the source is pickled once per worker).
       prefetch: batches read ahead.
@@ -186,7 +186,7 @@ class Loader:
 
     def __next__(self) -> dict[str, np.ndarray]:
         """The next batch: the source's keys stacked to (B, ...), plus ``index`` (B,) int64 and
-        ``valid`` (B,) bool. Batches run on across epochs; see :meth:`epoch_batches`."""
+        ``batch_valid`` (B,) bool. Batches run on across epochs; see :meth:`epoch_batches`."""
         e, p = self.epoch, self.position
         while len(self._pending) < self.prefetch:
             last = (self._pending[-1][0], self._pending[-1][1]) if self._pending else None
@@ -197,7 +197,7 @@ class Loader:
         samples = [f.result() if isinstance(f, cf.Future) else f for f in futs]
         batch = stack(samples)
         batch["index"] = idx
-        batch["valid"] = valid
+        batch["batch_valid"] = valid
         self.epoch, self.position = self._advance(e, p)
         return batch
 

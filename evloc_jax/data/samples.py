@@ -1,12 +1,13 @@
 """Sample assembly (SPEC 1, 4-7): event frame + depth input + target flow + mask + intrinsics.
 
 :func:`assemble` is the pure part (arrays in, arrays out): augment at full resolution (mirror,
-then rotation), compute the initial-pose filtered depth and the target flow at full resolution
-with ``geometry.flow_target.target_flow`` (so the occlusion filter sees the neighbours outside the
-crop, as in the release), then crop everything and move the principal point by the offset.
+then rotation), crop (the principal point moves by the offset), then compute the initial-pose
+filtered depth and the target flow with ``geometry.flow_target.target_flow``.
 :class:`SampleSource` reads a split of a dataset (M3ED layout or MVSEC) through the readers and
 the cache, and is the source of the input pipeline.
 
+The depth and target flow are computed on the crop with the crop's intrinsics (the same
+computation the OAM's target recomputation in training does).
 A view whose initial-pose depth input is empty inside the crop raises :class:`EmptyViewError`
 from :func:`assemble`; the source turns it into a flagged sample (``view_ok`` False, mask all
 False) so that training skips it through the mask and evaluation counts it.
@@ -46,7 +47,8 @@ def _target_flow_jit():
 
 def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop, offset,
              do_mirror: bool = False, angle: float = 0.0, max_depth: float = 10.0,
-             kernel: int = 5, threshold: float = 3.0) -> dict[str, np.ndarray]:
+             kernel: int = 5, threshold: float = 3.0,
+             points_size: int | None = None) -> dict[str, np.ndarray]:
     """One sample from full-resolution inputs.
 
     Args:
@@ -56,42 +58,61 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
       S: (4, 4) perturbation (initial camera -> true camera; X_init = S^-1 X_true).
       crop: (h, w); offset: (top, left) of the crop.
       do_mirror, angle: augmentation (mirror first, then rotation by ``angle`` radians about z).
+      points_size: when given, also return the augmented points padded to this many rows
+        (``points`` (P, 3), ``valid`` (P,)), which the OAM needs to recompute targets; points
+        behind the camera are dropped first; more than P points left is a ValueError.
     Returns: events (h, w, C) float32, depth (h, w, 1) float32 = filtered depth / max_depth, flow
-      (h, w, 2) float32 pixels, mask (h, w) bool, intrinsics (4,) float32 crop-adjusted (after
-      augmentation), perturbation (4, 4) float32.
+      (h, w, 2) float32 pixels, mask (h, w) bool, intrinsics (4,) float32 of the crop (after
+      augmentation), perturbation (4, 4) float32 [, points, valid].
+    The depth and the flow are computed on the crop itself with the crop's intrinsics: exactly
+    what the OAM target recomputation does, so both agree.
     Raises: EmptyViewError when the depth input is empty inside the crop.
     """
     from evloc_jax.geometry.camera import Intrinsics
 
     frame = np.asarray(frame, np.float32)
-    height, width = frame.shape[:2]
     intr = np.asarray(intr, np.float64)
     if do_mirror:
         frame, points, intr = augment.mirror(frame, points, intr)
     frame, points, intr = augment.rotate(frame, points, intr, angle)
+    top, left = int(offset[0]), int(offset[1])
+    ch, cw = int(crop[0]), int(crop[1])
+    fx, fy, cx, cy = intr
+    intr_crop = np.array([fx, fy, cx - left, cy - top], np.float32)
     n = len(points)
     m = points_bucket(n)
     pts = np.zeros((m, 3), np.float32)
     pts[:n] = points
     valid = np.arange(m) < n
-    ft = _target_flow_jit()(pts, valid, np.asarray(S, np.float32), Intrinsics(*intr.astype(np.float32)),
-                            height=height, width=width, kernel=kernel, threshold=float(threshold))
-    top, left = int(offset[0]), int(offset[1])
-    ch, cw = int(crop[0]), int(crop[1])
-    rows, cols = slice(top, top + ch), slice(left, left + cw)
-    depth = np.asarray(ft.depth)[rows, cols]
+    ft = _target_flow_jit()(pts, valid, np.asarray(S, np.float32), Intrinsics(*intr_crop),
+                            height=ch, width=cw, kernel=int(kernel), threshold=float(threshold))
+    depth = np.asarray(ft.depth)
     if not (depth > 0).any():
         raise EmptyViewError(f"no map point is visible from the initial pose inside the "
                              f"{ch}x{cw} crop ({n} points in the local map)")
-    fx, fy, cx, cy = intr
-    return {
-        "events": np.ascontiguousarray(frame[rows, cols]),
+    out = {
+        "events": np.ascontiguousarray(frame[top:top + ch, left:left + cw]),
         "depth": (depth / np.float32(max_depth)).astype(np.float32)[..., None],
-        "flow": np.asarray(ft.flow, np.float32)[rows, cols],
-        "mask": np.asarray(ft.mask, bool)[rows, cols],
-        "intrinsics": np.array([fx, fy, cx - left, cy - top], np.float32),
+        "flow": np.asarray(ft.flow, np.float32),
+        "mask": np.asarray(ft.mask, bool),
+        "intrinsics": intr_crop,
         "perturbation": np.asarray(S, np.float32),
     }
+    if points_size is not None:
+        out["points"], out["valid"] = pad_points(points, points_size)
+    return out
+
+
+def pad_points(points: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points with z > 0 padded to (size, 3) float32 and a (size,) bool validity mask."""
+    points = np.asarray(points, np.float32)
+    points = points[points[:, 2] > 0]
+    if len(points) > size:
+        raise ValueError(f"the local map has {len(points)} points in front of the camera, more "
+                         f"than points_size={size}: raise points_size")
+    out = np.zeros((size, 3), np.float32)
+    out[:len(points)] = points
+    return out, np.arange(size) < len(points)
 
 
 @functools.lru_cache(maxsize=None)
@@ -178,11 +199,14 @@ class SampleSource:
     Training: perturbation, crop offset, mirror and rotation from the sample's rng. Test: row k of
     the perturbation CSV, centred crop, no augmentation. Cached event frames and local maps
     (``evloc preprocess``) are used when present in ``cfg.cache_dir``.
+    ``points_size``: also deliver the augmented local map as ``points`` (P, 3) + ``valid`` (P,)
+    (the OAM recomputes its targets from them).
     Extra keys per sample: sample_id, sequence_id (index into ``self.sequences``), camera_id (0 left,
     1 right), pose_index, n_events, events_empty, view_ok.
     """
 
-    def __init__(self, cfg, split: str):
+    def __init__(self, cfg, split: str, *, points_size: int | None = None):
+        self.points_size = points_size
         if split not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
         self.cfg, self.split = cfg, split
@@ -263,7 +287,8 @@ class SampleSource:
         try:
             out = assemble(frame, points, intr, S, crop=cfg.crop, offset=offset,
                            do_mirror=do_mirror, angle=angle, max_depth=cfg.max_depth,
-                           kernel=cfg.occlusion_kernel, threshold=cfg.occlusion_threshold)
+                           kernel=cfg.occlusion_kernel, threshold=cfg.occlusion_threshold,
+                           points_size=self.points_size)
             view_ok = True
         except EmptyViewError:
             ch, cw = cfg.crop
@@ -271,6 +296,9 @@ class SampleSource:
                    "depth": np.zeros((ch, cw, 1), np.float32),
                    "flow": np.zeros((ch, cw, 2), np.float32), "mask": np.zeros((ch, cw), bool),
                    "intrinsics": np.zeros(4, np.float32), "perturbation": S}
+            if self.points_size is not None:
+                out["points"] = np.zeros((self.points_size, 3), np.float32)
+                out["valid"] = np.zeros(self.points_size, bool)
             view_ok = False
         out.update(sample_id=np.int64(k), sequence_id=np.int64(self.sequences.index(sid.sequence)),
                    camera_id=np.int64(0 if sid.camera == "left" else 1),
