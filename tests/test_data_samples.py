@@ -9,7 +9,7 @@ import pytest
 
 from evloc_jax.data import augment
 from evloc_jax.data.samples import EmptyViewError, SampleSource, assemble
-from evloc_jax.data.splits import pose_range, test_perturbations, train_ids
+from evloc_jax.data.splits import pose_range, load_test_perturbations, train_ids
 
 H, W = 40, 64
 
@@ -59,7 +59,9 @@ def test_mirrored_rotated_sample_is_consistent():
     intr_aug = np.array([50.0, 45.0, W - 31.3, 19.7])
     np.testing.assert_allclose(s["intrinsics"], [50, 45, W - 31.3 - 5, 19.7 - 3], rtol=1e-6)
     intr_crop = intr_aug - [0, 0, 5, 3]
-    ref = target_flow(P.astype(np.float32), np.ones(len(P), bool), S,
+    Ppad = np.zeros((2048, 3), np.float32)  # the bucket assemble uses: one compilation for both
+    Ppad[:len(P)] = P
+    ref = target_flow(Ppad, np.arange(2048) < len(P), S,
                       Intrinsics(*intr_crop.astype(np.float32)), 32, 48)
     np.testing.assert_allclose(s["depth"][..., 0], np.asarray(ref.depth) / 10.0, rtol=1e-6)
     np.testing.assert_allclose(s["flow"], np.asarray(ref.flow), atol=1e-5)
@@ -141,7 +143,7 @@ def test_crop_offsets():
 
 
 def test_empty_view_is_a_clear_skippable_error():
-    pts = _points(100) * np.array([1, 1, -1], np.float32)  # all behind the camera
+    pts = _points() * np.array([1, 1, -1], np.float32)  # all behind the camera
     with pytest.raises(EmptyViewError, match="no map point is visible"):
         assemble(np.zeros((H, W, 2), np.float32), pts, [50, 50, 32, 20], np.eye(4, dtype=np.float32),
                  crop=(32, 48), offset=(4, 8))
@@ -158,12 +160,12 @@ def test_splits_and_margins():
 
 def test_authors_csv_and_generated_file(shared_file, tmp_path):
     path = shared_file("data/init_poses/m3ed_falcon_indoor_flight_3_5.00_0.50.csv")
-    params = test_perturbations(path, 420, seed=0)
+    params = load_test_perturbations(path, 420, seed=0)
     assert params.shape == (420, 6)
     first = [float(v) for v in path.read_text().splitlines()[1].split(",")[1:]]
     np.testing.assert_array_equal(params[0], first)
     with pytest.raises(ValueError, match="has 420 rows, the test set has 421"):
-        test_perturbations(path, 421, seed=0)
+        load_test_perturbations(path, 421, seed=0)
     # round trip through write and read
     from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
 
@@ -171,12 +173,12 @@ def test_authors_csv_and_generated_file(shared_file, tmp_path):
     np.testing.assert_array_equal(read_perturbations(tmp_path / "copy.csv"), params)
     # a missing file is generated once from the seed, in the SPEC 5 ranges, and then kept
     new = tmp_path / "gen.csv"
-    a = test_perturbations(new, 50, seed=3)
+    a = load_test_perturbations(new, 50, seed=3)
     assert new.exists() and a.shape == (50, 6)
     assert np.abs(a[:, :2]).max() <= 0.5 and np.abs(a[:, 2]).max() <= 0.1
     assert np.abs(a[:, 3:]).max() <= np.deg2rad(5.0) + 1e-6
-    np.testing.assert_array_equal(test_perturbations(new, 50, seed=99), a)  # not regenerated
-    b = test_perturbations(tmp_path / "gen2.csv", 50, seed=3)
+    np.testing.assert_array_equal(load_test_perturbations(new, 50, seed=99), a)  # not regenerated
+    b = load_test_perturbations(tmp_path / "gen2.csv", 50, seed=3)
     np.testing.assert_allclose(b, a)
 
 

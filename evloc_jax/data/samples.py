@@ -22,7 +22,7 @@ import numpy as np
 
 from evloc_jax.data import augment, cache
 from evloc_jax.data.pipeline import sample_rng
-from evloc_jax.data.splits import (SampleId, test_ids, test_perturbations, train_ids,
+from evloc_jax.data.splits import (SampleId, make_test_ids, load_test_perturbations, train_ids,
                                    train_perturbation)
 
 
@@ -33,16 +33,6 @@ class EmptyViewError(ValueError):
 def points_bucket(n: int, minimum: int = 1024) -> int:
     """Padded point count (a power of two >= n, >= minimum) so one compilation serves many maps."""
     return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
-
-
-@functools.lru_cache(maxsize=None)
-def _target_flow_jit():
-    import jax
-
-    from evloc_jax.geometry.flow_target import target_flow
-
-    return jax.jit(target_flow, static_argnames=("height", "width", "kernel", "threshold",
-                                                 "max_flow"))
 
 
 def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop, offset,
@@ -69,6 +59,7 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
     Raises: EmptyViewError when the depth input is empty inside the crop.
     """
     from evloc_jax.geometry.camera import Intrinsics
+    from evloc_jax.geometry.flow_target import target_flow
 
     frame = np.asarray(frame, np.float32)
     intr = np.asarray(intr, np.float64)
@@ -84,8 +75,8 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
     pts = np.zeros((m, 3), np.float32)
     pts[:n] = points
     valid = np.arange(m) < n
-    ft = _target_flow_jit()(pts, valid, np.asarray(S, np.float32), Intrinsics(*intr_crop),
-                            height=ch, width=cw, kernel=int(kernel), threshold=float(threshold))
+    ft = target_flow(pts, valid, np.asarray(S, np.float32), Intrinsics(*intr_crop),
+                            ch, cw, kernel=int(kernel), threshold=float(threshold))
     depth = np.asarray(ft.depth)
     if not (depth > 0).any():
         raise EmptyViewError(f"no map point is visible from the initial pose inside the "
@@ -218,8 +209,8 @@ class SampleSource:
             self.perturbations = None
         else:
             s = cfg.test_sequence
-            self.ids = test_ids(s, counts[s], cfg.test_camera, cfg.margin)
-            self.perturbations = test_perturbations(
+            self.ids = make_test_ids(s, counts[s], cfg.test_camera, cfg.margin)
+            self.perturbations = load_test_perturbations(
                 perturbation_path(cfg), len(self.ids), seed=cfg.perturbation_seed,
                 max_rot_deg=cfg.max_rot_deg, max_trans=cfg.max_trans, max_z=cfg.max_z)
 

@@ -35,11 +35,11 @@ def train_ids(num_poses: dict[str, int], cameras, margin: int) -> list[SampleId]
             for i in pose_range(n, margin, s)]
 
 
-def test_ids(sequence: str, num_poses: int, camera: str, margin: int) -> list[SampleId]:
+def make_test_ids(sequence: str, num_poses: int, camera: str, margin: int) -> list[SampleId]:
     return [SampleId(sequence, camera, i) for i in pose_range(num_poses, margin, sequence)]
 
 
-def test_perturbations(path: str | os.PathLike, n: int, *, seed: int, max_rot_deg: float = 5.0,
+def load_test_perturbations(path: str | os.PathLike, n: int, *, seed: int, max_rot_deg: float = 5.0,
                        max_trans: float = 0.5, max_z: float = 0.1) -> np.ndarray:
     """(n, 6) [tx, ty, tz, rx, ry, rz] (metres, radians) of a test set, one row per sample.
 
