@@ -195,6 +195,7 @@ def _cfg(root, **kw):
 
 
 def test_source_on_a_tiny_m3ed_file(tmp_path):
+    pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
     from test_data_readers import write_tiny_m3ed
 
     write_tiny_m3ed(tmp_path)

@@ -20,10 +20,12 @@ import numpy as np
 
 def mirror(frame: np.ndarray, points: np.ndarray, intr: np.ndarray):
     """Horizontal mirror: (frame (H,W,C), points (N,3), intr (4,)) -> the same, mirrored."""
+    from evloc_jax.geometry.camera import Intrinsics, mirror as mirror_intrinsics
+
     width = frame.shape[1]
     pts = np.asarray(points, np.float32) * np.array([-1.0, 1.0, 1.0], np.float32)
-    fx, fy, cx, cy = np.asarray(intr, np.float64)
-    return np.ascontiguousarray(frame[:, ::-1]), pts, np.array([fx, fy, width - cx, cy])
+    m = mirror_intrinsics(Intrinsics(*np.asarray(intr, np.float64)), width)
+    return np.ascontiguousarray(frame[:, ::-1]), pts, np.array(m, np.float64)
 
 
 def rot_z(angle: float) -> np.ndarray:

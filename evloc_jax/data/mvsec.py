@@ -258,16 +258,10 @@ class MVSECSequence:
 
 
 def undistort_events(uv: np.ndarray, intrinsics, coeffs, model: str = "equidistant") -> np.ndarray:
-    """Undistorted pixel coordinates (N, 2) float64 (pinhole with the same intrinsics)."""
-    try:
-        from evloc_jax.geometry.camera import Intrinsics, undistort_pixels
-    except ImportError:  # geometry not merged yet: the same OpenCV call
-        import cv2
-        K = np.array([[intrinsics[0], 0, intrinsics[2]], [0, intrinsics[1], intrinsics[3]], [0, 0, 1]])
-        pts = np.asarray(uv, np.float64).reshape(-1, 1, 2)
-        D = np.asarray(coeffs, np.float64)
-        if model == "equidistant":
-            return cv2.fisheye.undistortPoints(pts, K, D, P=K).reshape(-1, 2)
-        return cv2.undistortPoints(pts, K, D, P=K).reshape(-1, 2)
-    return np.asarray(undistort_pixels(np.asarray(uv, np.float64), Intrinsics(*intrinsics),
-                                       np.asarray(coeffs), model=model))
+    """Undistorted pixel coordinates (N, 2) float64 (pinhole with the same intrinsics), through
+    ``geometry.camera.undistort_pixels`` (OpenCV)."""
+    from evloc_jax.geometry.camera import Intrinsics, undistort_pixels
+
+    intr = Intrinsics(*(float(v) for v in intrinsics))
+    return np.asarray(undistort_pixels(np.asarray(uv, np.float64), intr, np.asarray(coeffs),
+                                       model=model), np.float64)

@@ -58,7 +58,7 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
     what the OAM target recomputation does, so both agree.
     Raises: EmptyViewError when the depth input is empty inside the crop.
     """
-    from evloc_jax.geometry.camera import Intrinsics
+    from evloc_jax.geometry.camera import Intrinsics, crop as crop_intrinsics
     from evloc_jax.geometry.flow_target import target_flow
 
     frame = np.asarray(frame, np.float32)
@@ -68,8 +68,7 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
     frame, points, intr = augment.rotate(frame, points, intr, angle)
     top, left = int(offset[0]), int(offset[1])
     ch, cw = int(crop[0]), int(crop[1])
-    fx, fy, cx, cy = intr
-    intr_crop = np.array([fx, fy, cx - left, cy - top], np.float32)
+    intr_crop = np.array(crop_intrinsics(Intrinsics(*intr), top, left), np.float32)
     n = len(points)
     m = points_bucket(n)
     pts = np.zeros((m, 3), np.float32)
