@@ -214,3 +214,26 @@ def test_source_on_a_tiny_m3ed_file(tmp_path):
     assert all(np.array_equal(a[k], b[k]) for k in a)
     c = train.sample(3, epoch=2)
     assert not np.array_equal(a["perturbation"], c["perturbation"])
+
+
+def test_source_through_the_loader_and_empty_windows(tmp_path):
+    pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
+    from evloc_jax.data.pipeline import Loader
+    from test_data_readers import write_tiny_m3ed
+
+    write_tiny_m3ed(tmp_path, n_events=3)  # 3 events in 1 s: most windows are empty
+    src = SampleSource(_cfg(tmp_path, train_cameras=("left",)), "train")
+    inline = [next(Loader(src, 2, seed=4))]
+    lo = Loader(src, 2, seed=4)
+    ref = [next(lo) for _ in range(3)]
+    with Loader(src, 2, seed=4, num_workers=2) as threaded:
+        got = [next(threaded) for _ in range(3)]
+    for a, b in zip(ref, got):
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert all(np.array_equal(inline[0][k], ref[0][k]) for k in ref[0])
+    assert ref[0]["events"].shape == (2, 32, 48, 2) and ref[0]["perturbation"].shape == (2, 4, 4)
+    flags = np.concatenate([b["events_empty"] for b in ref])
+    counts = np.concatenate([b["n_events"] for b in ref])
+    assert flags.any() and np.array_equal(flags, counts == 0)
+    for b in ref:
+        assert not b["events"][b["events_empty"]].any()
