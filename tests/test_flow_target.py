@@ -49,7 +49,10 @@ def test_pure_translation_gives_the_analytic_flow():
     t = np.array([du * Z / INTR.fx, dv * Z / INTR.fy, 0.0])
     S = np.asarray(se3.make_transform(np.eye(3), t), np.float32)
     pts = plane(Z)
-    out = target_flow(pts, np.ones(len(pts), bool), S, INTR, H, W)
+    # Padded to the 4000 points of scene() with invalid slots (shares the compiled functions).
+    valid = np.r_[np.ones(len(pts), bool), np.zeros(4000 - len(pts), bool)]
+    pts = np.concatenate([pts, np.full((4000 - len(pts), 3), np.nan, np.float32)])
+    out = target_flow(pts, valid, S, INTR, H, W)
     # X_init = X_true - t: the point at true pixel (c, r) sits at (c - 5, r - 3) initially, so the
     # initial pixels of columns 0..W-6 and rows 0..H-4 all have flow (5, 3) and nothing else does.
     expected = np.zeros((H, W), bool)
@@ -57,7 +60,7 @@ def test_pure_translation_gives_the_analytic_flow():
     np.testing.assert_array_equal(out.mask, expected)
     np.testing.assert_array_equal(np.asarray(out.flow)[expected], np.tile([du, dv], (expected.sum(), 1)))
     np.testing.assert_allclose(np.asarray(out.depth)[expected], Z, rtol=1e-6)
-    fl = target_flow_float(pts, np.ones(len(pts), bool), S, INTR, H, W)
+    fl = target_flow_float(pts, valid, S, INTR, H, W)
     np.testing.assert_array_equal(fl.mask, expected)
     np.testing.assert_allclose(np.asarray(fl.flow)[expected], np.tile([du, dv], (expected.sum(), 1)), atol=1e-4)
 

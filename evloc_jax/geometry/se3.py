@@ -28,6 +28,7 @@ def is_concrete(*arrays) -> bool:
 
 
 # ----------------------------------------------------------------------------- rotations
+@jax.jit
 def euler_to_matrix(euler):
     """Euler angles ``(..., 3)`` = (rx, ry, rz) in radians -> rotation ``(..., 3, 3)``, R = Rz Ry Rx."""
     euler = jnp.asarray(euler)
@@ -41,6 +42,7 @@ def euler_to_matrix(euler):
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
+@jax.jit
 def matrix_to_euler(R):
     """Rotation ``(..., 3, 3)`` -> Euler ``(..., 3)`` (rx, ry, rz), inverse of ``euler_to_matrix``.
 
@@ -54,6 +56,7 @@ def matrix_to_euler(R):
     return jnp.stack([rx, ry, rz], axis=-1)
 
 
+@jax.jit
 def quaternion_to_matrix(q):
     """Quaternion ``(..., 4)`` (w, x, y, z), any non-zero norm -> rotation ``(..., 3, 3)``."""
     q = jnp.asarray(q)
@@ -67,6 +70,7 @@ def quaternion_to_matrix(q):
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
+@jax.jit
 def matrix_to_quaternion(R):
     """Rotation ``(..., 3, 3)`` -> unit quaternion ``(..., 4)`` (w, x, y, z) with w >= 0.
 
@@ -97,6 +101,7 @@ def matrix_to_quaternion(R):
 
 
 # ----------------------------------------------------------------------------- transforms
+@jax.jit
 def make_transform(R, t):
     """Rotation ``(..., 3, 3)`` and translation ``(..., 3)`` (metres) -> ``(..., 4, 4)``."""
     R, t = jnp.asarray(R), jnp.asarray(t)
@@ -139,7 +144,11 @@ def check_se3(T, name: str = "transform", atol: float = 1e-4) -> None:
 def invert_transform(T):
     """Exact inverse of a rigid transform ``(..., 4, 4)``: ``[R^T | -R^T t]``."""
     check_se3(T, "invert_transform: T")
-    T = jnp.asarray(T)
+    return _invert(T)
+
+
+@jax.jit
+def _invert(T):
     Rt = jnp.swapaxes(T[..., :3, :3], -1, -2)
     t = -jnp.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
     return make_transform(Rt, t)
@@ -153,18 +162,21 @@ def compose(*Ts):
     return out
 
 
+@jax.jit
 def transform_points(T, X):
     """Apply ``T (..., 4, 4)`` to points ``X (..., N, 3)`` -> ``(..., N, 3)``: ``R X + t``."""
     T, X = jnp.asarray(T), jnp.asarray(X)
     return jnp.einsum("...ij,...nj->...ni", T[..., :3, :3], X) + T[..., None, :3, 3]
 
 
+@jax.jit
 def params_to_transform(params):
     """``(..., 6)`` = (tx, ty, tz, rx, ry, rz) -> ``(..., 4, 4)``, ``S = Trans(t) @ R(euler)``."""
     params = jnp.asarray(params)
     return make_transform(euler_to_matrix(params[..., 3:6]), params[..., 0:3])
 
 
+@jax.jit
 def transform_to_params(T):
     """``(..., 4, 4)`` -> ``(..., 6)`` (tx, ty, tz, rx, ry, rz); inverse of ``params_to_transform``."""
     T = jnp.asarray(T)

@@ -14,6 +14,9 @@ estimate ``S_est`` estimates it. Two metrics:
 
 from __future__ import annotations
 
+from functools import partial
+
+import jax
 import jax.numpy as jnp
 
 from evloc_jax.geometry.se3 import check_se3, invert_transform, make_transform
@@ -21,6 +24,7 @@ from evloc_jax.geometry.se3 import check_se3, invert_transform, make_transform
 METRICS = ("exact", "reference")
 
 
+@jax.jit
 def rotation_angle(R):
     """Angle in radians of rotations ``(..., 3, 3)``: atan2(|axis part|, cos part), accurate near
     0 and pi (no arccos of a clipped trace)."""
@@ -41,7 +45,11 @@ def pose_error(S_est, S_true, metric: str = "exact"):
         raise ValueError(f"pose_error: metric must be one of {METRICS}, got {metric!r}")
     check_se3(S_est, "pose_error: S_est")
     check_se3(S_true, "pose_error: S_true")
-    S_est, S_true = jnp.asarray(S_est), jnp.asarray(S_true)
+    return _pose_error(jnp.asarray(S_est), jnp.asarray(S_true), metric)
+
+
+@partial(jax.jit, static_argnames=("metric",))
+def _pose_error(S_est, S_true, metric):
     if metric == "exact":
         E = invert_transform(S_est) @ S_true
     else:
