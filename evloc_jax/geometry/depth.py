@@ -94,12 +94,6 @@ def depth_map(points, valid, intr: Intrinsics, height: int, width: int):
     return _depth_map(jnp.asarray(points), jnp.asarray(valid, bool), intr, height, width)
 
 
-def _quadrants(dy: int, dx: int):
-    # The four quadrants of SPEC 4 include the centre row and column.
-    return [q for q, (sy, sx) in enumerate(((-1, -1), (1, -1), (-1, 1), (1, 1)))
-            if dy * sy >= 0 and dx * sx >= 0]
-
-
 @partial(jax.jit, static_argnames=("kernel",))
 def _occluded(depth, intr, kernel, threshold):
     """Occlusion mask ``(H, W)`` bool of SPEC 4 (see ``occlusion_filter``).
