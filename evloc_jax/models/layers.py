@@ -53,7 +53,7 @@ class Conv2d(nn.Module):
     kernel_size: int | Sequence[int] = 3
     stride: int = 1
     padding: int | Sequence[int] = 0
-    init: str = "torch"  # "torch" | "kaiming_out"
+    weight_init: str = "torch"  # "torch" | "kaiming_out"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -62,12 +62,12 @@ class Conv2d(nn.Module):
         cin = x.shape[-1]
         fan_in = cin * kh * kw
         bound = 1.0 / math.sqrt(fan_in)
-        if self.init == "kaiming_out":
+        if self.weight_init == "kaiming_out":
             kinit = _normal(math.sqrt(2.0 / (self.features * kh * kw)))
-        elif self.init == "torch":
+        elif self.weight_init == "torch":
             kinit = _uniform(bound)
         else:
-            raise ValueError(f"Conv2d init must be 'torch' or 'kaiming_out', got {self.init!r}")
+            raise ValueError(f"Conv2d init must be 'torch' or 'kaiming_out', got {self.weight_init!r}")
         kernel = self.param("kernel", kinit, (kh, kw, cin, self.features))
         bias = self.param("bias", _uniform(bound), (self.features,))
         y = lax.conv_general_dilated(

@@ -123,14 +123,59 @@ class EventDepthRAFT(nn.Module):
         return RAFTOutput(flow_up=flow_up, flow_low=flow_low[-1], aux=aux)
 
 
-def init_variables(model: EventDepthRAFT, key: jax.Array, batch_size: int = 1) -> dict:
-    """Initialise {'params', 'batch_stats'} with one iteration on zeros of the config's image size."""
+def variable_shapes(model: EventDepthRAFT, batch_size: int = 1) -> dict:
+    """Shapes of {'params', 'batch_stats'} (jax.ShapeDtypeStruct leaves), nothing allocated."""
     cfg = model.config
-    h, w = cfg.image_size if cfg.oam else (64, 64)
-    h, w = max(h, 8 * 2 ** (cfg.corr_levels - 1)), max(w, 8 * 2 ** (cfg.corr_levels - 1))
-    depth = jnp.zeros((batch_size, h, w, 1), jnp.float32)
-    events = jnp.zeros((batch_size, h, w, cfg.event_channels), jnp.float32)
-    return dict(model.init({"params": key}, depth, events, iters=1, train=False))
+    need = 8 * 2 ** (cfg.corr_levels - 1)
+    h, w = cfg.image_size if cfg.oam else (need, need)
+    depth = jax.ShapeDtypeStruct((batch_size, h, w, 1), jnp.float32)
+    events = jax.ShapeDtypeStruct((batch_size, h, w, cfg.event_channels), jnp.float32)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    return dict(jax.eval_shape(lambda k, d, e: model.init(k, d, e, iters=1), key, depth, events))
+
+
+def init_variables(model: EventDepthRAFT, key: jax.Array, batch_size: int = 1) -> dict:
+    """Fresh {'params', 'batch_stats'} for ``model``, PyTorch's initial distributions.
+
+    Drawn on the host with numpy from a seed taken from ``key`` (deterministic per key), on the
+    shapes of ``model.init`` (``jax.eval_shape``, no forward pass): jit-compiling ~190 random
+    initialisers costs minutes on a small CPU. Distributions are those of the flax initialisers
+    of ``layers`` (``model.init`` gives the same distributions, other draws): kaiming normal
+    (fan_out) for encoder conv kernels, uniform +-1/sqrt(fan_in) for other kernels and all
+    biases, batch-norm scale 1 / bias 0 / running mean 0 / running var 1.
+    """
+    import numpy as np
+
+    shapes = variable_shapes(model, batch_size)
+    seed = np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+                      else key).astype(np.uint32).ravel().tolist()
+    rng = np.random.default_rng(seed)
+
+    def fill(tree, path=()):
+        out = {}
+        for name, leaf in tree.items():
+            if isinstance(leaf, dict) or hasattr(leaf, "items"):
+                out[name] = fill(leaf, path + (name,))
+                continue
+            shape = tuple(leaf.shape)
+            if path[0] == "batch_stats":
+                arr = np.zeros(shape) if name == "mean" else np.ones(shape)
+            elif "scale" in tree:  # a batch norm
+                arr = np.ones(shape) if name == "scale" else np.zeros(shape)
+            else:
+                kshape = tuple(tree["kernel"].shape)
+                fan_in = int(np.prod(kshape[:-1]))
+                encoder = path[1] in ("fnet_lidar", "fnet_event", "cnet")
+                if name == "kernel" and encoder:
+                    fan_out = kshape[-1] * kshape[0] * kshape[1]
+                    arr = rng.normal(0.0, np.sqrt(2.0 / fan_out), shape)
+                else:
+                    bound = 1.0 / np.sqrt(fan_in)
+                    arr = rng.uniform(-bound, bound, shape)
+            out[name] = jnp.asarray(arr, jnp.float32)
+        return out
+
+    return {coll: fill(dict(tree), (coll,)) for coll, tree in shapes.items()}
 
 
 def count_params(variables: dict) -> int:

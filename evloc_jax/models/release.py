@@ -207,10 +207,10 @@ def _expected(config: RAFTConfig):
     """[(collection, path, torch_key, flax shape)] for a config, without allocating."""
     import jax
 
-    from evloc_jax.models.raft import EventDepthRAFT, init_variables
+    from evloc_jax.models.raft import EventDepthRAFT, variable_shapes
 
     model = EventDepthRAFT(config)
-    shapes = jax.eval_shape(lambda k: init_variables(model, k), jax.random.PRNGKey(0))
+    shapes = variable_shapes(model)
     out = []
     for coll in ("params", "batch_stats"):
         flat = jax.tree_util.tree_flatten_with_path(shapes.get(coll, {}))[0]
