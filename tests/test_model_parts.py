@@ -155,3 +155,38 @@ def test_oam_sizes():
     assert oam_feature_size(600, 960) == (19, 30)
     assert oam_fc_inputs(600, 960) == 19 * 30 * 19 * 30
     assert oam_feature_size(64, 96) == (2, 3)
+
+
+def test_offset_head_matches_numpy_composition():
+    """OAM head: convs (checked above) then correlation order (h1, w1, h2, w2), / sqrt(1024),
+    FC layers, LeakyReLU(0.1), tanh scaling; recomputed here in numpy from the same params."""
+    from evloc_jax.models.oam import OffsetHead
+
+    rng = np.random.default_rng(6)
+    t, b, h, w, c = 2, 1, 4, 6, 8
+    warped = jnp.asarray(rng.normal(size=(t, b, h, w, c)), jnp.float32)
+    f2 = jnp.asarray(rng.normal(size=(b, h, w, c)), jnp.float32)
+    head = OffsetHead()
+    v = head.init(jax.random.PRNGKey(0), warped, f2)
+    p = v["params"]
+    out = np.asarray(head.apply(v, warped, f2))
+    assert out.shape == (t, b, 6)
+
+    def branch(x, c1, c2):
+        y = Conv2d(512, 3, 2, 1).apply({"params": p[c1]}, x)
+        y = np.maximum(np.asarray(instance_norm(y)), 0)
+        return np.asarray(Conv2d(1024, 3, 2, 1).apply({"params": p[c2]}, jnp.asarray(y)))
+
+    a = branch(warped.reshape(t * b, h, w, c), "conva1", "conva2").reshape(t, b, 1, 2, 1024)
+    e = branch(f2, "convb1", "convb2")  # (b, 1, 2, 1024)
+    corr = np.zeros((t, b, 2, 2))
+    for i in range(2):  # flattened index = pos1 * 2 + pos2, pos = row * 2 + col (1 x 2 maps)
+        for j in range(2):
+            corr[:, :, i, j] = (a[:, :, 0, i] * e[None, :, 0, j]).sum(-1) / 32.0
+    x = corr.reshape(t, b, 4)
+    lrelu = lambda z: np.where(z > 0, z, 0.1 * z)
+    lin = lambda z, n: z @ np.asarray(p[n]["kernel"]) + np.asarray(p[n]["bias"])
+    x = lrelu(lin(x, "fc1"))
+    tr = 0.1 * np.tanh(lin(lrelu(lin(x, "fc1_trasl")), "fc2_trasl"))
+    rot = np.pi / 180 * np.tanh(lin(lrelu(lin(x, "fc1_rot")), "fc2_rot"))
+    np.testing.assert_allclose(out, np.concatenate([tr, rot], -1), rtol=1e-4, atol=1e-7)

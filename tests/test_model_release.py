@@ -1,0 +1,167 @@
+"""Release checkpoints: restricted unpickling, key/shape checks, OAM keys, export round trip."""
+
+import os
+import pickle
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evloc_jax.models import EventDepthRAFT, RAFTConfig, init_variables, release
+
+PTH = "fixtures/reference_raft/evloc_raft_seed0.pth"
+
+
+def write_zip(path, pkl: bytes, storages=None):
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("archive/data.pkl", pkl)
+        zf.writestr("archive/byteorder", "little")
+        for k, v in (storages or {}).items():
+            zf.writestr(f"archive/data/{k}", v)
+
+
+class _Evil:
+    def __init__(self, cmd):
+        self.cmd = cmd
+
+    def __reduce__(self):
+        return (os.system, (self.cmd,))
+
+
+def test_refuses_a_pickle_that_would_run_os_system(tmp_path):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "evil.pth"
+    write_zip(path, pickle.dumps({"w": _Evil(f"touch {marker}")}, protocol=2))
+    with pytest.raises(ValueError, match=r"refusing to load global '(posix|os|nt)\.system'"):
+        release.load(path)
+    assert not marker.exists()
+
+
+def test_refuses_builtins_eval(tmp_path):
+    path = tmp_path / "eval.pth"
+    write_zip(path, b"\x80\x02cbuiltins\neval\nX\x04\x00\x00\x001+1\x85R.")
+    with pytest.raises(ValueError, match="builtins.eval"):
+        release.read_state_dict(path)
+
+
+def test_truncated_and_missing_files(tmp_path, shared_file):
+    data = shared_file(PTH).read_bytes()
+    cut = tmp_path / "cut.pth"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        release.load(cut)
+    with pytest.raises(FileNotFoundError):
+        release.load(tmp_path / "nope.pth")
+
+
+def test_storage_overrun_is_refused(tmp_path):
+    """A tensor whose size/stride would read past its storage is a corrupt file, not a crash."""
+    w = release._PickleWriter()
+    w.global_("collections", "OrderedDict")
+    w.buf += b")R("
+    w.str_("x")
+    w.tensor("0", "FloatStorage", (4, 4), 16)
+    w.buf += b"u."
+    path = tmp_path / "short.pth"
+    write_zip(path, bytes(w.buf), {"0": np.zeros(16, np.float32).tobytes()})
+    assert release.read_state_dict(path)["x"].shape == (4, 4)
+    write_zip(path, bytes(w.buf), {"0": np.zeros(8, np.float32).tobytes()})
+    with pytest.raises(ValueError, match="storage"):
+        release.read_state_dict(path)
+
+
+def test_reader_matches_key_list(shared_file):
+    sd = release.read_state_dict(shared_file(PTH))
+    listed = {}
+    for line in shared_file("fixtures/reference_raft/state_dict_keys.txt").read_text().splitlines():
+        key, shape, _dtype = line.split("\t")
+        listed[key] = eval(shape)  # "(64, 2, 7, 7)" -> tuple (a file of ours, not a checkpoint)
+    assert list(sd) == list(listed)
+    assert {k: v.shape for k, v in sd.items()} == listed
+    assert sd["cnet.norm1.num_batches_tracked"].dtype == np.int64
+
+
+def test_module_prefix_wrapper_and_mismatch_errors(tmp_path, shared_file):
+    sd = release.read_state_dict(shared_file(PTH))
+    wrapped = tmp_path / "wrapped.pth"
+    # a DataParallel-style state_dict inside a checkpoint dict: rewrite with the exporter + wrapper
+    release.write_state_dict(wrapped, {"module." + k: v for k, v in sd.items()})
+    assert set(release.read_state_dict(wrapped)) == set(sd)
+    # shape mismatch: the first offending key and both shapes
+    bad = dict(sd)
+    bad["update_block.gru.convq2.weight"] = np.zeros((128, 384, 1, 5), np.float32)
+    p = tmp_path / "bad.pth"
+    release.write_state_dict(p, bad)
+    with pytest.raises(ValueError, match=r"update_block\.gru\.convq2\.weight.*\(128, 384, 1, 5\)"
+                                         r".*\(128, 384, 5, 1\)"):
+        release.load(p)
+    missing = {k: v for k, v in sd.items() if k != "update_block.mask.2.bias"}
+    release.write_state_dict(p, missing)
+    with pytest.raises(ValueError, match=r"update_block\.mask\.2\.bias.*missing"):
+        release.load(p)
+    extra = dict(sd, **{"update_block.extra.weight": np.zeros(3, np.float32)})
+    release.write_state_dict(p, extra)
+    with pytest.raises(ValueError, match="unexpected key 'update_block.extra.weight'"):
+        release.load(p)
+    with pytest.raises(ValueError, match="event_channels|fnet_event.conv1.weight"):
+        release.load(shared_file(PTH), RAFTConfig(event_channels=10))
+
+
+def test_checkpoint_dict_wrapper(tmp_path):
+    w = release._PickleWriter()
+    w.buf += b"}"  # {'epoch': 3, 'state_dict': OrderedDict(x=tensor)}
+    w.str_("epoch")
+    w.int_(3)
+    w.buf += b"s"
+    w.str_("state_dict")
+    w.global_("collections", "OrderedDict")
+    w.buf += b")R("
+    w.str_("module.x")
+    w.tensor("0", "FloatStorage", (2, 3), 6)
+    w.buf += b"us."
+    path = tmp_path / "ckpt.pth"
+    write_zip(path, bytes(w.buf), {"0": np.arange(6, dtype=np.float32).tobytes()})
+    sd = release.read_state_dict(path)
+    np.testing.assert_array_equal(sd["x"], np.arange(6).reshape(2, 3))
+
+
+def test_oam_keys_at_600x960_match_the_release(shared_file):
+    listed = {}
+    path = shared_file("fixtures/reference_raft/oam_state_dict_keys_600x960.txt")
+    for line in path.read_text().splitlines():
+        key, shape = line.split("\t")
+        listed[key] = eval(shape)
+    _, expected = release._expected(RAFTConfig(oam=True, image_size=(600, 960)))  # eval_shape only
+    ours = {key: release._torch_shape(shape) for _c, _p, key, shape in expected
+            if key.startswith("offset_head.")}
+    assert ours == listed
+
+
+def test_oam_checkpoint_round_trip_small(tmp_path):
+    cfg = RAFTConfig(oam=True, image_size=(64, 96))
+    model = EventDepthRAFT(cfg)
+    v = init_variables(model, jax.random.PRNGKey(3))
+    path = tmp_path / "oam.pth"
+    release.export(path, v, cfg)
+    sd = release.read_state_dict(path)
+    assert sd["offset_head.fc1.weight"].shape == (512, (2 * 3) ** 2)
+    assert "cnet.layer2.0.downsample.1.running_var" in sd
+    with pytest.raises(ValueError, match="image_size"):
+        release.load(path)  # 64 x 96 cannot be told from the FC size alone
+    model2, v2 = release.load(path, image_size=(64, 96))
+    assert model2.config == cfg
+    flat = jax.tree_util.tree_leaves_with_path(v)
+    flat2 = dict(jax.tree_util.tree_leaves_with_path(v2))
+    assert len(flat) == len(flat2)
+    for kp, leaf in flat:
+        np.testing.assert_array_equal(leaf, flat2[kp])
+    rng = np.random.default_rng(0)
+    d = jnp.asarray(rng.uniform(size=(2, 64, 96, 1)), jnp.float32)
+    e = jnp.asarray(rng.uniform(size=(2, 64, 96, 2)), jnp.float32)
+    out = jax.jit(lambda v: model2.apply(v, d, e, iters=2))(v2)
+    assert out.aux.shape == (2, 2, 6)
+    aux = np.asarray(out.aux)
+    assert np.all(np.abs(aux[..., :3]) <= 0.1) and np.all(np.abs(aux[..., 3:]) <= np.pi / 180)
+    assert np.abs(aux).max() > 0
