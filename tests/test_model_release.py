@@ -165,3 +165,16 @@ def test_oam_checkpoint_round_trip_small(tmp_path):
     aux = np.asarray(out.aux)
     assert np.all(np.abs(aux[..., :3]) <= 0.1) and np.all(np.abs(aux[..., 3:]) <= np.pi / 180)
     assert np.abs(aux).max() > 0
+
+
+def test_garbage_pickle_and_non_state_dict(tmp_path):
+    path = tmp_path / "garbage.pth"
+    write_zip(path, b"\x80\x02h\x07.")  # BINGET of a memo entry that does not exist
+    with pytest.raises(ValueError, match="corrupt data.pkl"):
+        release.read_state_dict(path)
+    write_zip(path, pickle.dumps({"epoch": 3}, protocol=2))
+    with pytest.raises(ValueError, match="no state_dict"):
+        release.read_state_dict(path)
+    (tmp_path / "plain.pth").write_bytes(b"not a zip at all")
+    with pytest.raises(ValueError, match="zip"):
+        release.read_state_dict(tmp_path / "plain.pth")

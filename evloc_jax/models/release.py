@@ -144,8 +144,9 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
     except zipfile.BadZipFile as e:
         raise ValueError(f"{path}: not a complete zip archive ({e}); the file is truncated or "
                          f"corrupt, or a legacy (pre-1.6) torch file: re-save it with torch.save")
-    except (EOFError, pickle.UnpicklingError) as e:
-        raise ValueError(f"{path}: corrupt data.pkl ({e})")
+    except (EOFError, pickle.UnpicklingError, TypeError, KeyError, IndexError, AttributeError,
+            struct.error) as e:
+        raise ValueError(f"{path}: corrupt data.pkl ({type(e).__name__}: {e})")
     return _unwrap(obj, path)
 
 

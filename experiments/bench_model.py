@@ -1,0 +1,134 @@
+"""Speed of EventDepthRAFT: compile time and median step time, forward and training step.
+
+    python experiments/bench_model.py            # 600 x 960 and 256 x 320
+    python experiments/bench_model.py --small    # 256 x 320 only (CPU-friendly)
+    python experiments/bench_model.py --oam --remat --repeats 5
+
+Forward: test mode (batch 1, 24 iterations). Training step: batch 2, 12 iterations, RAFT sequence
+loss (gamma 0.8) against a random target on a random mask, gradients, AdamW (lr 4e-5, wd 1e-4,
+eps 1e-8) with global-norm clipping 1.0, batch-norm statistics updated. Inputs are random; the
+time does not depend on values. Prints one table row per (size, mode).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _sequence_loss(preds, target, mask, gamma=0.8):
+    """Minimal RAFT sequence loss (used when evloc_jax.training.loss is absent)."""
+    import jax.numpy as jnp
+
+    n = preds.shape[0]
+    w = gamma ** jnp.arange(n - 1, -1, -1, dtype=jnp.float32)
+    err = jnp.sqrt(jnp.sum((preds - target) ** 2, axis=-1))
+    valid = mask.astype(jnp.float32)
+    per_iter = jnp.sum(err * valid, axis=(1, 2, 3)) / (jnp.sum(valid) + 1e-5)
+    return jnp.sum(w * per_iter)
+
+
+def _timed(fn, args, repeats):
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    times = []
+    out = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    return compile_s, statistics.median(times), out
+
+
+def bench(size, args):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import optax
+
+    from evloc_jax.models import EventDepthRAFT, RAFTConfig, count_params, init_variables
+
+    try:
+        from evloc_jax.training.loss import sequence_loss
+
+        def loss_of(preds, target, mask):
+            return sequence_loss(preds, target, mask, 0.8)[0]
+    except ImportError:  # pragma: no cover - standalone use of the models package
+        loss_of = _sequence_loss
+
+    h, w = size
+    cfg = RAFTConfig(oam=args.oam, image_size=(h, w), remat=args.remat)
+    model = EventDepthRAFT(cfg)
+    variables = init_variables(model, jax.random.PRNGKey(0))
+    n_params = count_params(variables)
+    rng = np.random.default_rng(0)
+    rows = []
+
+    d1 = jnp.asarray(rng.uniform(size=(1, h, w, 1)), jnp.float32)
+    e1 = jnp.asarray(rng.uniform(size=(1, h, w, cfg.event_channels)), jnp.float32)
+    fwd = jax.jit(lambda v, d, e: model.apply(v, d, e, iters=args.test_iters).flow_up[-1])
+    c, m, _ = _timed(fwd, (variables, d1, e1), args.repeats)
+    rows.append((f"{h}x{w}", f"forward b1 it{args.test_iters}", n_params, c, m))
+
+    b = 2
+    d2 = jnp.asarray(rng.uniform(size=(b, h, w, 1)), jnp.float32)
+    e2 = jnp.asarray(rng.uniform(size=(b, h, w, cfg.event_channels)), jnp.float32)
+    target = jnp.asarray(rng.normal(0, 5, size=(b, h, w, 2)), jnp.float32)
+    mask = jnp.asarray(rng.uniform(size=(b, h, w)) < 0.3)
+    tx = optax.chain(optax.clip_by_global_norm(1.0),
+                     optax.adamw(4e-5, eps=1e-8, weight_decay=1e-4))
+    params, bstats = variables["params"], variables["batch_stats"]
+    opt_state = tx.init(params)
+
+    def step(params, bstats, opt_state, key):
+        def loss_fn(p):
+            out, upd = model.apply({"params": p, "batch_stats": bstats}, d2, e2,
+                                   iters=args.train_iters, train=True, mutable=["batch_stats"],
+                                   rngs={"dropout": key})
+            return loss_of(out.flow_up, target, mask), upd["batch_stats"]
+
+        (loss, new_bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), new_bs, opt_state, loss
+
+    train = jax.jit(step)
+    c, m, out = _timed(train, (params, bstats, opt_state, jax.random.PRNGKey(1)), args.repeats)
+    assert np.isfinite(float(out[-1]))
+    rows.append((f"{h}x{w}", f"train b{b} it{args.train_iters}", n_params, c, m))
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--small", action="store_true", help="only 256 x 320")
+    p.add_argument("--oam", action="store_true", help="with the OAM head")
+    p.add_argument("--remat", action="store_true", help="rematerialise the update iterations")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs after compilation")
+    p.add_argument("--test-iters", type=int, default=24)
+    p.add_argument("--train-iters", type=int, default=12)
+    args = p.parse_args(argv)
+    import jax
+
+    sizes = [(256, 320)] if args.small else [(600, 960), (256, 320)]
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__},"
+          f" oam={args.oam}, remat={args.remat}, repeats={args.repeats}")
+    rows = []
+    for size in sizes:
+        rows += bench(size, args)
+    print(f"| size | mode | params | compile s | median step s |")
+    print(f"|---|---|---|---|---|")
+    for size, mode, n, c, m in rows:
+        print(f"| {size} | {mode} | {n:,} | {c:.1f} | {m:.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
