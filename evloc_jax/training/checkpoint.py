@@ -12,6 +12,7 @@ A checkpoint written with another configuration is refused with the list of diff
 
 from __future__ import annotations
 
+import json
 import warnings
 from pathlib import Path
 
@@ -32,6 +33,7 @@ def _manager(path: Path, keep: int, best: bool) -> ocp.CheckpointManager:
     options = ocp.CheckpointManagerOptions(
         max_to_keep=keep,
         create=True,
+        cleanup_tmp_directories=True,  # leftovers of an interrupted save
         enable_async_checkpointing=False,
         best_fn=(lambda m: m["epe"]) if best else None,
         best_mode="min",
@@ -53,6 +55,11 @@ class Checkpointer:
 
     # ------------------------------------------------------------------ save
     def _save(self, manager, state, extra: dict, metrics=None) -> None:
+        try:
+            json.dumps(extra)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"checkpoint extra data (config, iterator state) is not JSON: {err}; "
+                             "the data pipeline's get_state() must return plain values") from None
         step = int(jax.device_get(state.step))
         args = ocp.args.Composite(state=ocp.args.StandardSave(state.to_dict()),
                                   extra=ocp.args.JsonSave(extra))

@@ -17,6 +17,7 @@ updated by that step and the last good checkpoint stays the newest.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -49,6 +50,15 @@ def _log(path: Path, record: dict) -> None:
 
 def _to_host(metrics: dict) -> dict:
     return {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_steps(model, config, mesh):
+    """Sharded train and eval steps, built once per (model, config, mesh)."""
+    train_step = parallel.jit_sharded(train_step_fn(model, config), mesh)
+    eval_step = parallel.jit_sharded(eval_step_fn(model, config), mesh, donate=False,
+                                     returns_state=False)
+    return train_step, eval_step
 
 
 def evaluate(eval_step, state, val_iter, mesh) -> dict:
@@ -117,9 +127,7 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
     save_config(config, workdir / "config.json")
 
     state = parallel.replicate(state, mesh)
-    train_step = parallel.jit_sharded(train_step_fn(model, config), mesh)
-    eval_step = parallel.jit_sharded(eval_step_fn(model, config), mesh, donate=False,
-                                     returns_state=False)
+    train_step, eval_step = _compiled_steps(model, config, mesh)
     lr_fn = learning_rate_schedule(config.train, steps_per_epoch)
     log_path = workdir / "metrics.jsonl"
     data_state = (lambda: train_iter.get_state()) if hasattr(train_iter, "get_state") else (lambda: None)

@@ -8,6 +8,7 @@ into it). The optimiser ``tx`` is a static field, so the state passes through ``
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.struct
@@ -55,16 +56,20 @@ def sample_shapes(cfg) -> dict:
     return {"depth": (b, h, w, 1), "events": (b, h, w, c)}
 
 
-def init_variables(model, rng, shapes: dict) -> dict:
-    """Initialise the model's variables from zeros of ``shapes`` (one RAFT iteration suffices:
-    the parameters do not depend on the iteration count)."""
-    depth = jnp.zeros(shapes["depth"], jnp.float32)
-    events = jnp.zeros(shapes["events"], jnp.float32)
-
-    @jax.jit
+@functools.lru_cache(maxsize=16)
+def _jitted_init(model, depth_shape: tuple, events_shape: tuple):
     def init(key):
+        depth = jnp.zeros(depth_shape, jnp.float32)
+        events = jnp.zeros(events_shape, jnp.float32)
         return model.init({"params": key, "dropout": key}, depth, events, iters=1, train=False)
 
+    return jax.jit(init)
+
+
+def init_variables(model, rng, shapes: dict) -> dict:
+    """Initialise the model's variables from zeros of ``shapes`` (one RAFT iteration suffices:
+    the parameters do not depend on the iteration count). Compiled once per (model, shapes)."""
+    init = _jitted_init(model, tuple(shapes["depth"]), tuple(shapes["events"]))
     return dict(init(rng))
 
 

@@ -12,6 +12,8 @@ loop then stops.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -46,7 +48,7 @@ def train_step_fn(model, cfg):
         key = jax.random.fold_in(state.rng, state.step)
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (loss, (metrics, batch_stats)), grads = grad_fn(state.params, state, batch, key)
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         new_state = state.apply_gradients(grads, batch_stats)
         ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
         # a non-finite step keeps the previous state (the loop stops on it)
@@ -57,8 +59,9 @@ def train_step_fn(model, cfg):
     return step
 
 
+@functools.lru_cache(maxsize=16)
 def make_train_step(model, cfg):
-    """``jax.jit`` of the train step, donating the state."""
+    """``jax.jit`` of the train step, donating the state (one per (model, cfg), cached)."""
     return jax.jit(train_step_fn(model, cfg), donate_argnums=0)
 
 
@@ -73,6 +76,7 @@ def eval_step_fn(model, cfg):
     return step
 
 
+@functools.lru_cache(maxsize=16)
 def make_eval_step(model, cfg):
     """``jax.jit`` of the test-mode step (``eval.iters`` iterations, running batch statistics)."""
     return jax.jit(eval_step_fn(model, cfg))
