@@ -74,6 +74,9 @@ class ModelConfig:
     corr_radius: int = 4
     dropout: float = 0.0
     oam: bool = False
+    oam_dropout: float = 0.1
+    oam_warp: str = "release"  # "release" | "exact" feature warp in the OAM
+    remat: bool = False  # rematerialise update iterations (less memory, more compute)
 
 
 @dataclass(frozen=True)
@@ -119,6 +122,7 @@ CHOICES = {
     "data.dataset": ("m3ed", "mvsec"),
     "data.test_camera": ("left", "right"),
     "data.representation": tuple(REPRESENTATION_CHANNELS),
+    "model.oam_warp": ("release", "exact"),
     "train.schedule": ("onecycle", "constant"),
     "train.oam_gradient": ("stop", "through"),
     "eval.metric": ("exact", "reference"),

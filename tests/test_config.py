@@ -26,7 +26,7 @@ def test_defaults_follow_the_spec():
     assert (cfg.train.lr, cfg.train.weight_decay, cfg.train.eps) == (4e-5, 1e-4, 1e-8)
     assert (cfg.train.iters, cfg.eval.iters, cfg.train.gamma) == (12, 24, 0.8)
     assert (cfg.train.warmup, cfg.train.clip_norm, cfg.train.oam_gradient) == (0.05, 1.0, "stop")
-    assert cfg.model == ModelConfig(2, 256, 128, 128, 4, 4, 0.0, False)
+    assert cfg.model == ModelConfig(2, 256, 128, 128, 4, 4, 0.0, False, 0.1, "release", False)
     hash(cfg)  # hashable: usable as a static jit argument
 
 
@@ -107,6 +107,17 @@ def test_save_read_round_trip_and_diff(tmp_path):
     assert diff_configs(cfg, other, ignore=("seed", "train.lr")) == []
     assert config_to_dict(cfg)["data"]["crop"] == list(cfg.data.crop)
     assert config_from_dict(config_to_dict(cfg)) == cfg
+
+
+def test_model_config_builds_the_real_raftconfig():
+    from evloc_jax.models import RAFTConfig
+
+    cfg = load_config(Path(CONFIGS[0]).parent / "synthetic_tiny.toml")
+    rc = model_config(cfg)
+    assert isinstance(rc, RAFTConfig)
+    assert rc.image_size == cfg.data.crop and rc.iters == cfg.train.iters
+    assert (rc.feature_dim, rc.corr_levels, rc.oam) == (32, 2, False)
+    assert model_config(Config()) == RAFTConfig()  # the defaults agree
 
 
 def test_model_config_builds_raftconfig_lazily(monkeypatch):
