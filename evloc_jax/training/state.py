@@ -89,5 +89,6 @@ def create_train_state(model, config, rng, shapes: dict | None = None, *,
     params = variables["params"]
     batch_stats = variables.get("batch_stats", {})
     tx = tx or make_optimizer(config.train, steps_per_epoch)
+    # the rng is copied: the train step donates the state, and the caller may reuse its key
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, batch_stats=batch_stats,
-                      opt_state=tx.init(params), rng=jnp.asarray(train_rng), tx=tx)
+                      opt_state=tx.init(params), rng=jnp.array(train_rng, copy=True), tx=tx)
