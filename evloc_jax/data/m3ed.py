@@ -60,16 +60,18 @@ def _as_str(v) -> str:
     return str(v)
 
 
-def crop_box(points: np.ndarray, x_range, y_range) -> np.ndarray:
-    """Boolean (N,) mask of points with x_range[0] < x < x_range[1] and y_range[0] < y < y_range[1]."""
-    x, y = points[:, 0], points[:, 1]
-    return (x > x_range[0]) & (x < x_range[1]) & (y > y_range[0]) & (y < y_range[1])
-
-
-def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(4, 4) @ (N, 3) points in float64 -> (N, 3) float64."""
-    T = np.asarray(T, np.float64)
-    return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
+def local_map_cols(P: np.ndarray, T_lidar_map: np.ndarray, T_cam_lidar: np.ndarray, x_range,
+                   y_range) -> np.ndarray:
+    """Map points ``P`` (3, N) float32 -> camera-frame points (M, 3) float32 of those inside the
+    LiDAR-frame box (x_range, y_range, strict): only x, y are computed for every point, the full
+    transform ``T_cam_lidar @ T_lidar_map`` only for the kept ones."""
+    T1 = np.asarray(T_lidar_map, np.float64)
+    xy = T1[:2, :3].astype(np.float32) @ P + T1[:2, 3:].astype(np.float32)
+    keep = ((xy[0] > x_range[0]) & (xy[0] < x_range[1]) & (xy[1] > y_range[0])
+            & (xy[1] < y_range[1]))
+    T = np.asarray(T_cam_lidar, np.float64) @ T1
+    cam = T[:3, :3].astype(np.float32) @ P[:, keep] + T[:3, 3:].astype(np.float32)
+    return np.ascontiguousarray(cam.T)
 
 
 class M3EDSequence:
@@ -207,8 +209,11 @@ class M3EDSequence:
     # -- map --------------------------------------------------------------------------------
     def global_map(self) -> np.ndarray:
         """(N, 3) float32 map points in the L0 frame (read once, kept)."""
-        if self._map is None:
-            self._map = read_pcd(self.map_path)
+        return self._global_map_cols().T
+
+    def _global_map_cols(self) -> np.ndarray:
+        if self._map is None:  # (3, N) float32, so that R @ P is one BLAS call
+            self._map = np.ascontiguousarray(read_pcd(self.map_path).T)
         return self._map
 
     def local_map(self, index: int, camera: str = "left") -> np.ndarray:
@@ -216,9 +221,8 @@ class M3EDSequence:
 
         L0 -> Ln by ``Ln_T_L0[index]``, keep the LiDAR-frame crop box, then LiDAR -> camera."""
         index = self.check_index(index)
-        pts_l = apply_transform(self.Ln_T_L0[index], self.global_map())
-        keep = crop_box(pts_l, self.local_map_x, self.local_map_y)
-        return apply_transform(self.calib(camera).T_cam_lidar, pts_l[keep]).astype(np.float32)
+        return local_map_cols(self._global_map_cols(), self.Ln_T_L0[index],
+                              self.calib(camera).T_cam_lidar, self.local_map_x, self.local_map_y)
 
     # -- grayscale --------------------------------------------------------------------------
     def has_grayscale(self, which: str = "left") -> bool:

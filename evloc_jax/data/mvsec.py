@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from evloc_jax.data import h5util
-from evloc_jax.data.m3ed import CameraCalib, EventWindow, apply_transform, crop_box
+from evloc_jax.data.m3ed import CameraCalib, EventWindow, local_map_cols
 
 # SPEC 13: indoor_flying, left DAVIS (equidistant model), 346 x 260
 DEFAULT_INTRINSICS = (226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847)
@@ -166,6 +166,7 @@ class MVSECSequence:
         self.ts = np.round((pose_ts_s - self.t0_s) * 1e6).astype(np.int64)
         self.pose_ts_s = pose_ts_s
         self._map = None
+        self._map_cols = None
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -244,9 +245,11 @@ class MVSECSequence:
         """The map in the camera frame at pose ``index``, LiDAR-frame crop box: (M, 3) float32."""
         self.calib(camera)
         index = self.check_index(index)
-        cam = apply_transform(np.linalg.inv(self.T_world_cam[index]), self.world_map())
-        lidar = apply_transform(np.linalg.inv(self.T_cam_lidar), cam)
-        return cam[crop_box(lidar, self.local_map_x, self.local_map_y)].astype(np.float32)
+        if self._map_cols is None:
+            self._map_cols = np.ascontiguousarray(self.world_map().T)
+        T_lidar_world = np.linalg.inv(self.T_cam_lidar) @ np.linalg.inv(self.T_world_cam[index])
+        return local_map_cols(self._map_cols, T_lidar_world, self.T_cam_lidar, self.local_map_x,
+                              self.local_map_y)
 
     def grayscale(self, index: int, which: str = "left") -> np.ndarray:
         """The DAVIS frame nearest in time to pose ``index``: (260, 346) uint8."""
