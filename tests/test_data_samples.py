@@ -237,3 +237,9 @@ def test_source_through_the_loader_and_empty_windows(tmp_path):
     assert flags.any() and np.array_equal(flags, counts == 0)
     for b in ref:
         assert not b["events"][b["events_empty"]].any()
+    from evloc_jax.data.samples import make_loader
+
+    test = make_loader(_cfg(tmp_path, batch_size=4), "test")
+    batches = list(test.epoch_batches())  # 6 test samples -> 2 batches, the last one padded
+    assert [b["batch_valid"].tolist() for b in batches] == [[True] * 4, [True, True, False, False]]
+    np.testing.assert_array_equal(np.concatenate([b["sample_id"] for b in batches])[:6], np.arange(6))

@@ -188,7 +188,8 @@ class Loader:
         """The next batch: the source's keys stacked to (B, ...), plus ``index`` (B,) int64 and
         ``batch_valid`` (B,) bool. Batches run on across epochs; see :meth:`epoch_batches`."""
         e, p = self.epoch, self.position
-        while len(self._pending) < self.prefetch:
+        ahead = self.prefetch if self.num_workers > 0 else 1  # inline: nothing to overlap
+        while len(self._pending) < ahead:
             last = (self._pending[-1][0], self._pending[-1][1]) if self._pending else None
             ne, np_ = self._advance(*last) if last else (e, p)
             self._submit(ne, np_)

@@ -300,3 +300,15 @@ class SampleSource:
         """Sample k as the pipeline would deliver it in ``epoch`` (seed: cfg.shuffle_seed)."""
         seed = self.cfg.shuffle_seed if seed is None else seed
         return self.get(k, sample_rng(seed, epoch, k))
+
+
+def make_loader(cfg, split: str, *, points_size: int | None = None, worker: str = "thread"):
+    """The :class:`pipeline.Loader` of a split: training shuffles with ``cfg.shuffle_seed`` and
+    drops the last partial batch; test keeps the order and pads the last batch
+    (``batch["batch_valid"]``)."""
+    from evloc_jax.data.pipeline import Loader
+
+    train = split == "train"
+    return Loader(SampleSource(cfg, split, points_size=points_size), cfg.batch_size,
+                  seed=cfg.shuffle_seed, shuffle=train, drop_remainder=train,
+                  num_workers=cfg.num_workers, worker=worker)
