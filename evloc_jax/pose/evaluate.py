@@ -1,0 +1,265 @@
+"""Evaluation over a test split (SPEC 10, 11): network flow -> PnP -> pose errors, EPE, F1.
+
+    from evloc_jax.pose.evaluate import evaluate, model_predictor
+    from evloc_jax.pose.weights import load_model
+    model, variables = load_model("runs/x", cfg)
+    result = evaluate(cfg, model_predictor(model, variables, cfg.eval.iters), out_dir="results")
+    print(result.table)
+
+The test split is ``data.SampleSource(cfg.data, "test")`` (test sequence, test camera, the
+``margin`` poses skipped at both ends, row k of the test perturbation CSV for sample k, centred
+crop) read in order through ``data.pipeline.Loader`` in batches of ``data.batch_size``; the last
+batch is padded to the same shape so the network compiles once. ``predict(batch) -> (B, H, W, 2)``
+is any flow predictor: ``model_predictor`` wraps a network (jitted, the last of ``iters``
+iterations); a test passes an oracle that returns the target flow.
+
+Per sample: PnP (``pnp.solve_pnp_batch`` on the depth input times ``max_depth``), the error of the
+initial pose (identity estimate) and of the refined one (``errors.pose_error``, "exact" or
+"reference"), and the flow's EPE and F1 against the target (``training.loss.flow_metrics``). An
+outlier (PnP failure) keeps the initial pose: its refined error is its initial error. A view with
+no map point inside the crop (``view_ok`` False) is not refined and not in the statistics; it is
+counted (``empty_views``) and listed in the CSV. Output files are described in ``report``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from evloc_jax.pose import report
+from evloc_jax.pose.pnp import PnPOptions, solve_pnp_batch, stack_results
+
+# per-sample record fields, in CSV column order (see report.write_csv)
+FIELDS = ("id", "sequence", "pose_index", "view_ok", "events_empty", "init_t_cm", "init_r_deg",
+          "ref_t_cm", "ref_r_deg", "success", "matches", "inliers", "epe", "f1", "flow_pixels")
+
+
+@dataclasses.dataclass
+class EvalResult:
+    """records: FIELDS -> (N,) arrays (one row per test sample, in id order); summary: the JSON
+    summary (``report.summarize``); table: the printed table; files: written paths by kind."""
+
+    records: dict
+    summary: dict
+    table: str
+    files: dict
+
+
+class _Subset:
+    """The first ``n`` samples of a source (``--limit``)."""
+
+    def __init__(self, source, n: int):
+        self.source, self.n = source, int(n)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def get(self, index, rng):
+        return self.source.get(index, rng)
+
+
+def model_predictor(model, variables, iters: int) -> Callable[[dict], np.ndarray]:
+    """``predict(batch) -> (B, H, W, 2)`` float32 flow of the last of ``iters`` RAFT iterations,
+    from ``batch["depth"]`` (B, H, W, 1) and ``batch["events"]`` (B, H, W, C); jitted once per
+    shape (``localize.predict_flow``)."""
+    from evloc_jax.pose.localize import predict_flow
+
+    def predict(batch):
+        return predict_flow(model, variables, batch["depth"], batch["events"], iters=int(iters))
+
+    return predict
+
+
+@functools.lru_cache(maxsize=None)
+def _per_sample_metrics():
+    import jax
+
+    from evloc_jax.training.loss import flow_metrics
+
+    def one(pred, target, mask):
+        m = flow_metrics(pred[None], target[None], mask[None])
+        return m["epe"], m["f1"], m["valid"]
+
+    return jax.jit(jax.vmap(one))
+
+
+def _pose_errors(S_est, S_true, metric):
+    from evloc_jax.pose.errors import pose_error
+
+    t, r = pose_error(np.asarray(S_est, np.float32), np.asarray(S_true, np.float32), metric=metric)
+    return np.asarray(t, np.float64), np.asarray(r, np.float64)
+
+
+def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None = None,
+             limit: int | None = None, out_dir=None, overlays: int = 4, progress: bool = True,
+             pnp_options: PnPOptions | None = None, source=None, title: str = "") -> EvalResult:
+    """Evaluate a flow predictor on the test split of ``cfg`` (see the module docstring).
+
+    Args:
+        cfg: an ``evloc_jax.config.Config``.
+        predict: ``batch -> (B, H, W, 2)`` flow in pixels (e.g. ``model_predictor``).
+        metric: "exact" | "reference" (default ``cfg.eval.metric``).
+        limit: evaluate only the first ``limit`` test samples.
+        out_dir: write ``samples.csv``, ``summary.json``, ``errors.png`` and ``overlays/*.png``
+            there (None: nothing is written).
+        overlays: number of samples (evenly spread over the test set) drawn as overlays.
+        pnp_options: PoseLib options (default: SPEC 10 with ``eval.max_reproj_error``).
+        source: a ``SampleSource`` to use instead of ``SampleSource(cfg.data, "test")``.
+        title: first line of the printed table.
+    Returns:
+        EvalResult (records, summary, table, files).
+    """
+    from tqdm import tqdm
+
+    from evloc_jax.data.pipeline import Loader
+    from evloc_jax.data.samples import SampleSource
+    from evloc_jax.pose.errors import METRICS
+
+    metric = cfg.eval.metric if metric is None else metric
+    if metric not in METRICS:
+        raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+    if pnp_options is None:
+        pnp_options = PnPOptions(max_reproj_error=float(cfg.eval.max_reproj_error))
+    source = SampleSource(cfg.data, "test") if source is None else source
+    n_total = len(source)
+    if limit is not None:
+        if limit < 1:
+            raise ValueError(f"limit must be >= 1, got {limit}")
+        n_total = min(n_total, int(limit))
+    if n_total == 0:
+        raise ValueError("the test split is empty: check data.test_sequence and data.margin")
+    picks = set(np.unique(np.linspace(0, n_total - 1, max(overlays, 0)).round().astype(int)).tolist()
+                if overlays > 0 else [])
+
+    batch_size = min(int(cfg.data.batch_size), n_total)
+    loader = Loader(_Subset(source, n_total), batch_size, seed=0, shuffle=False,
+                    drop_remainder=False, num_workers=int(cfg.data.num_workers))
+    metrics_fn = _per_sample_metrics()
+    rows = {k: [] for k in FIELDS}
+    kept = {}  # sample id -> what an overlay needs
+    max_depth = float(cfg.data.max_depth)
+    with loader, tqdm(total=n_total, disable=not progress, desc="evaluate", unit="sample") as bar:
+        for batch in loader.epoch_batches():
+            take = np.asarray(batch["batch_valid"], bool)
+            ok = take & np.asarray(batch["view_ok"], bool)
+            flow = np.asarray(predict(batch), np.float32)
+            if flow.shape != batch["flow"].shape:
+                raise ValueError(f"predict returned flow {flow.shape}, expected {batch['flow'].shape}")
+            epe, f1, pixels = (np.asarray(a, np.float64) for a in
+                               metrics_fn(flow, batch["flow"], batch["mask"]))
+            S_true = np.asarray(batch["perturbation"], np.float64)
+            poses = np.tile(np.eye(4), (len(take), 1, 1))
+            success = np.zeros(len(take), bool)
+            matches = np.zeros(len(take), np.int64)
+            inliers = np.zeros(len(take), np.int64)
+            if ok.any():
+                depth_m = batch["depth"][ok, ..., 0].astype(np.float64) * max_depth
+                res = stack_results(solve_pnp_batch(flow[ok], depth_m, batch["intrinsics"][ok],
+                                                    options=pnp_options))
+                poses[ok], success[ok] = res["poses"], res["success"]
+                matches[ok], inliers[ok] = res["num_matches"], res["num_inliers"]
+            init_t, init_r = _pose_errors(np.broadcast_to(np.eye(4), S_true.shape), S_true, metric)
+            ref_t, ref_r = _pose_errors(poses, S_true, metric)
+            ref_t, ref_r = np.where(success, ref_t, init_t), np.where(success, ref_r, init_r)
+            ids = np.asarray(batch["sample_id"], np.int64)
+            for j in np.nonzero(take)[0]:
+                k = int(ids[j])
+                sid = source.ids[k]
+                values = (k, sid.sequence, int(batch["pose_index"][j]), bool(ok[j]),
+                          bool(batch["events_empty"][j]), init_t[j], init_r[j], ref_t[j], ref_r[j],
+                          bool(success[j]), int(matches[j]), int(inliers[j]), epe[j], f1[j],
+                          int(pixels[j]))
+                for name, v in zip(FIELDS, values):
+                    rows[name].append(v)
+                if k in picks and ok[j]:
+                    kept[k] = {"events": batch["events"][j], "depth": batch["depth"][j, ..., 0] * max_depth,
+                               "intrinsics": batch["intrinsics"][j], "S_true": S_true[j],
+                               "S_est": poses[j], "success": bool(success[j]),
+                               "errors": (init_t[j], init_r[j], ref_t[j], ref_r[j])}
+            bar.update(int(take.sum()))
+
+    records = {k: np.asarray(v) for k, v in rows.items()}
+    summary = report.summarize(records, metric=metric)
+    table = report.format_table(summary, title=title)
+    files = {}
+    if out_dir is not None:
+        files = write_outputs(out_dir, records, summary, kept, cfg, source)
+    return EvalResult(records, summary, table, files)
+
+
+def write_outputs(out_dir, records, summary, kept, cfg, source) -> dict:
+    """CSV, JSON, error plot and overlays under ``out_dir``; returns {kind: path(s)}."""
+    from evloc_jax.pose import plots
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {"csv": out / "samples.csv", "summary": out / "summary.json",
+             "errors_plot": out / "errors.png", "overlays": []}
+    report.write_csv(files["csv"], records, FIELDS)
+    report.write_json(files["summary"], summary)
+    ok = records["view_ok"].astype(bool)
+    plots.error_distributions(records["init_t_cm"][ok], records["init_r_deg"][ok],
+                              records["ref_t_cm"][ok], records["ref_r_deg"][ok], files["errors_plot"],
+                              metric=summary["metric"])
+    for k, item in sorted(kept.items()):
+        sid = source.ids[k]
+        points = local_map(source, sid)
+        h, w = item["depth"].shape
+        d_ref, d_true = refined_and_true_depth(points, item["S_true"], item["S_est"],
+                                               item["intrinsics"], h, w, cfg.data)
+        path = out / "overlays" / f"overlay_{k:05d}.png"
+        it, ir, rt, rr = item["errors"]
+        plots.overlay(item["events"], item["depth"], d_ref, d_true, path,
+                      title=f"sample {k} ({sid.sequence}, pose {sid.index})",
+                      labels=(f"initial pose: {it:.1f} cm, {ir:.2f} deg",
+                              f"refined pose: {rt:.1f} cm, {rr:.2f} deg"
+                              + ("" if item["success"] else " (PnP failed)"),
+                              "true pose"))
+        files["overlays"].append(path)
+    return files
+
+
+def local_map(source, sid) -> np.ndarray:
+    """(N, 3) local map of a sample in its true camera frame (the cache's copy when present)."""
+    from evloc_jax.data import cache
+
+    cache_dir = getattr(source.cfg, "cache_dir", "")
+    if cache_dir:
+        path = cache.item_path(cache_dir, sid.sequence, sid.camera, "local_map", sid.index)
+        if path.exists():
+            return cache.load(path).astype(np.float32)
+    return np.asarray(source.reader(sid.sequence).local_map(sid.index, sid.camera), np.float32)
+
+
+def refined_and_true_depth(points_true, S_true, S_est, intrinsics, height: int, width: int,
+                           data_cfg) -> tuple[np.ndarray, np.ndarray]:
+    """Filtered depth maps (H, W) metres of the local map seen from the refined and the true pose.
+
+    The initial camera sees ``X_init = S^-1 X_true`` (SPEC 5) and ``S_est`` maps initial-camera
+    points into the estimated true camera, so the refined camera sees ``S_est S^-1 X_true``;
+    with ``S_est = S`` that is the true view. ``intrinsics`` are the crop's [fx, fy, cx, cy].
+    """
+    import jax.numpy as jnp
+
+    from evloc_jax.data.samples import points_bucket
+    from evloc_jax.geometry.camera import Intrinsics
+    from evloc_jax.geometry.depth import visible_depth_map
+
+    n = len(points_true)
+    pts = np.zeros((points_bucket(n), 3), np.float64)
+    pts[:n] = points_true
+    valid = np.arange(len(pts)) < n
+    intr = Intrinsics(*np.asarray(intrinsics, np.float32))
+    T_ref = np.asarray(S_est, np.float64) @ np.linalg.inv(np.asarray(S_true, np.float64))
+    out = []
+    for T in (T_ref, np.eye(4)):
+        X = (pts @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        depth, _ = visible_depth_map(jnp.asarray(X), jnp.asarray(valid), intr, int(height), int(width),
+                                     kernel=int(data_cfg.occlusion_kernel),
+                                     threshold=float(data_cfg.occlusion_threshold))
+        out.append(np.asarray(depth))
+    return out[0], out[1]

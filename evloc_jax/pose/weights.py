@@ -1,0 +1,98 @@
+"""Network weights for evaluation: an orbax training checkpoint or a release ``.pth``.
+
+``load_model(ckpt, cfg)`` returns ``(model, variables)`` for either kind:
+
+- a ``.pth`` file (the authors' PyTorch release, or ``models.release.export``): read with
+  ``models.release.load``; the network configuration comes from the file itself;
+- an orbax checkpoint folder written by ``training.checkpoint.Checkpointer``: the run folder
+  (``<workdir>``, holding ``checkpoints/``), its ``checkpoints`` folder, or any folder holding
+  ``best/`` or ``latest/``. The best step is used when there is one, else the newest
+  (``training.checkpoint.load_weights``). The network configuration is ``cfg``'s, or the one the
+  checkpoint was written with (``checkpoint_config``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def checkpoint_root(path) -> Path:
+    """The folder holding ``best/`` and/or ``latest/`` for a run folder or checkpoint folder."""
+    path = Path(path)
+    for candidate in (path, path / "checkpoints"):
+        if (candidate / "best").is_dir() or (candidate / "latest").is_dir():
+            return candidate
+    raise FileNotFoundError(
+        f"checkpoint {path}: no best/ or latest/ folder in it or in {path / 'checkpoints'}; give a "
+        "training run folder, its checkpoints/ folder, or a release .pth file")
+
+
+def _steps(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        return []
+    steps = [p for p in folder.iterdir() if p.is_dir() and p.name.isdigit()]
+    return sorted(steps, key=lambda p: int(p.name), reverse=True)
+
+
+def checkpoint_config(path):
+    """The ``evloc_jax.config.Config`` an orbax checkpoint was written with.
+
+    Reads the ``extra`` item (JSON) of the best, else the newest, step under ``path`` (see
+    ``checkpoint_root``). Raises FileNotFoundError when there is no step, ValueError when the step
+    holds no configuration.
+    """
+    import orbax.checkpoint as ocp
+
+    from evloc_jax.config import config_from_dict
+
+    root = checkpoint_root(path)
+    for which in ("best", "latest"):
+        for step_dir in _steps(root / which):
+            try:
+                extra = ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(step_dir / "extra")
+            except Exception:  # noqa: BLE001 - an unreadable step: try the next one
+                continue
+            if not isinstance(extra, dict) or "config" not in extra:
+                raise ValueError(f"checkpoint {step_dir}: its extra item holds no 'config'; pass "
+                                 "--config with the experiment file it was trained with")
+            return config_from_dict(extra["config"], f"{step_dir}/extra")
+    raise FileNotFoundError(f"checkpoint {root}: no readable step under best/ or latest/")
+
+
+def load_model(ckpt, cfg=None):
+    """``(model, variables)`` of a release ``.pth`` or an orbax checkpoint (module docstring).
+
+    Args:
+        ckpt: path of a ``.pth`` file or of a checkpoint folder.
+        cfg: an ``evloc_jax.config.Config``; for orbax it fixes the network (default: the
+            checkpoint's own config); for a ``.pth`` with the OAM its ``data.crop`` is the image
+            size. A checkpoint that does not fit the configured network raises ValueError.
+    Returns:
+        model: ``EventDepthRAFT``; variables: ``{"params", "batch_stats"}`` (numpy / jax arrays).
+    """
+    path = Path(ckpt)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if path.is_file():
+        from evloc_jax.models import release
+
+        image_size = tuple(cfg.data.crop) if cfg is not None else None
+        return release.load(path, image_size=image_size)
+
+    import jax
+
+    from evloc_jax.config import model_config
+    from evloc_jax.models import EventDepthRAFT, init_variables
+    from evloc_jax.training.checkpoint import load_weights
+
+    root = checkpoint_root(path)
+    if cfg is None:
+        cfg = checkpoint_config(root)
+    model = EventDepthRAFT(model_config(cfg))
+    # shapes only: no compile of an init, the checkpoint supplies the values
+    abstract = jax.eval_shape(lambda key: init_variables(model, key), jax.random.PRNGKey(0))
+    params, batch_stats = load_weights(root, abstract["params"], abstract.get("batch_stats", {}))
+    variables = {"params": params}
+    if batch_stats:
+        variables["batch_stats"] = batch_stats
+    return model, variables
