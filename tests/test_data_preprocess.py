@@ -40,3 +40,35 @@ def test_preprocess_writes_resumes_and_matches(tmp_path):
     assert stats["frames"] == 1 and stats["maps"] == 0 and stats["skipped"] == 5
     assert victim.exists()
     assert not list((tmp_path / "cache").rglob("*.tmp*"))
+
+
+def test_evloc_preprocess_command(tmp_path, capsys):
+    pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
+    from evloc_jax.cli import main
+
+    root = tmp_path / "data"
+    root.mkdir()
+    write_tiny_m3ed(root)
+    toml = tmp_path / "exp.toml"
+    toml.write_text(f'''[data]
+dataset = "m3ed"
+root = "{root}"
+train_sequences = ["tiny"]
+train_cameras = ["left", "right"]
+test_sequence = "tiny"
+margin = 3
+crop = [32, 48]
+representation = "count"
+''')
+    assert main(["preprocess", "--config", str(toml), "--no-progress"]) == 2
+    assert "data.cache_dir is empty" in capsys.readouterr().err
+    cache_dir = tmp_path / "c"
+    assert main(["preprocess", "--config", str(toml), "--no-progress",
+                 "--set", f'data.cache_dir="{cache_dir}"', "--map-dtype", "float16"]) == 0
+    assert "8 frames and 8 local maps written" in capsys.readouterr().out  # 4 poses x 2 cameras
+    m = np.load(cache_dir / "tiny" / "right" / "local_map" / "000004.npy")
+    assert m.dtype == np.float16
+    np.testing.assert_allclose(m, M3EDSequence(root, "tiny").local_map(4, "right"), atol=0.01)
+    assert main(["preprocess", "--config", str(toml), "--no-progress",
+                 "--set", f'data.cache_dir="{cache_dir}"']) == 0
+    assert "0 frames and 0 local maps written, 8 poses already cached" in capsys.readouterr().out
