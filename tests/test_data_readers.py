@@ -137,6 +137,18 @@ def test_m3ed_bad_input(tmp_path):
         M3EDSequence(tmp_path, "tiny")
 
 
+def test_m3ed_truncated_data_file_and_missing_map(tmp_path):
+    write_tiny_m3ed(tmp_path)
+    raw = (tmp_path / "tiny_data.h5").read_bytes()
+    (tmp_path / "tiny_data.h5").write_bytes(raw[: len(raw) // 2])
+    seq = M3EDSequence(tmp_path, "tiny")  # the data file is opened on first use
+    with pytest.raises(ValueError, match="tiny_data.h5.*truncated"):
+        seq.event_window(3)
+    (tmp_path / "tiny_global.pcd").unlink()
+    with pytest.raises(FileNotFoundError, match="tiny_global.pcd"):
+        M3EDSequence(tmp_path, "tiny")
+
+
 def test_pcd_ascii_binary_compressed(tmp_path):
     rng = np.random.default_rng(1)
     pts = rng.normal(size=(50, 3)).astype(np.float32)
