@@ -196,17 +196,36 @@ KALIBR = """cam0:
   intrinsics: [226.38, 226.15, 173.64, 133.73]
   resolution: [346, 260]
   rostopic: /davis/left/image_raw
+  T_cam0_lidar:
+  - [0.0, -1.0, 0.0, 0.01]
+  - [0.0, 0.0, -1.0, 0.02]
+  - [1.0, 0.0, 0.0, 0.03]
+  - [0.0, 0.0, 0.0, 1.0]   # trailing comment
+cam1:
+  intrinsics: [1, 2, 3, 4]
 """
 
 
-def test_kalibr_subset():
+def test_kalibr_subset(tmp_path):
+    from evloc_jax.data.mvsec import read_kalibr_calib
+
+    (tmp_path / "c.yaml").write_text(KALIBR)
+    calib = read_kalibr_calib(tmp_path / "c.yaml")
+    np.testing.assert_array_equal(calib["T_cam_lidar"][:3, 3], [0.01, 0.02, 0.03])
+    assert calib["resolution"] == (346, 260) and calib["distortion_model"] == "equidistant"
+    with pytest.raises(KeyError, match="no key 'distortion_coeffs'"):
+        read_kalibr_calib(tmp_path / "c.yaml", "cam1")
+    with pytest.raises(KeyError, match="no camera block 'cam2'"):
+        read_kalibr_calib(tmp_path / "c.yaml", "cam2")
+    assert parse_kalibr_yaml(KALIBR)["cam1"]["intrinsics"] == [1, 2, 3, 4]
     c = parse_kalibr_yaml(KALIBR)["cam0"]
     assert c["intrinsics"] == [226.38, 226.15, 173.64, 133.73]
     assert c["resolution"] == [346, 260] and c["distortion_model"] == "equidistant"
     assert np.asarray(c["T_cam_imu"]).shape == (4, 4) and c["T_cam_imu"][0][3] == 0.1
 
 
-def test_mvsec_events_poses_map(tmp_path):
+def write_tiny_mvsec(root, name="fly"):
+    """A tiny MVSEC layout by hand (events, 6 poses, 3 NaN-padded scans); returns the arrays."""
     rng = np.random.default_rng(3)
     t0 = 1_500_000_000.25
     n = 3000
@@ -221,13 +240,21 @@ def test_mvsec_events_poses_map(tmp_path):
     scans[0, :3, :3] = [[2, 0, 0], [3, 1, 0], [4, -1, 0.5]]
     scans[2, :2, :3] = [[5, 0, 0], [6, 2, 0]]
     scans_ts = pose_ts[[0, 2, 4]] + 0.001
-    with h5py.File(tmp_path / "fly_data.hdf5", "w") as f:
+    with h5py.File(root / f"{name}_data.hdf5", "w") as f:
         f["davis/left/events"] = ev
         f["velodyne/scans"] = scans
         f["velodyne/scans_ts"] = scans_ts
-    with h5py.File(tmp_path / "fly_gt.hdf5", "w") as f:
+    with h5py.File(root / f"{name}_gt.hdf5", "w") as f:
         f["davis/left/pose"] = T_world_cam
         f["davis/left/pose_ts"] = pose_ts
+    return dict(t0=t0, ev=ev, pose_ts=pose_ts, T_world_cam=T_world_cam, T_cam_lidar=T_cam_lidar,
+                scans=scans)
+
+
+def test_mvsec_events_poses_map(tmp_path):
+    d = write_tiny_mvsec(tmp_path)
+    t0, ev, pose_ts, T_world_cam, T_cam_lidar, scans = (
+        d[k] for k in ("t0", "ev", "pose_ts", "T_world_cam", "T_cam_lidar", "scans"))
     seq = MVSECSequence(tmp_path / "fly_data.hdf5", tmp_path / "fly_gt.hdf5",
                         T_cam_lidar=T_cam_lidar, voxel=0.0, coarse_step=64)
     assert seq.num_poses == 6

@@ -243,3 +243,27 @@ def test_source_through_the_loader_and_empty_windows(tmp_path):
     batches = list(test.epoch_batches())  # 6 test samples -> 2 batches, the last one padded
     assert [b["batch_valid"].tolist() for b in batches] == [[True] * 4, [True, True, False, False]]
     np.testing.assert_array_equal(np.concatenate([b["sample_id"] for b in batches])[:6], np.arange(6))
+
+
+def test_source_on_a_tiny_mvsec_file(tmp_path):
+    pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
+    from test_data_readers import KALIBR, write_tiny_mvsec
+
+    d = write_tiny_mvsec(tmp_path)
+    M = d["T_cam_lidar"]
+    rows = "\n".join(f"  - [{', '.join(str(float(v)) for v in r)}]" for r in M)
+    (tmp_path / "fly_calib.yaml").write_text(KALIBR.split("  T_cam0_lidar:")[0]
+                                             + "  T_cam0_lidar:\n" + rows + "\n")
+    cfg = _cfg(tmp_path, dataset="mvsec", train_sequences=("fly",), train_cameras=("left",),
+               test_sequence="fly", margin=1, crop=(240, 320), representation="count")
+    src = SampleSource(cfg, "test")
+    assert len(src) == 4
+    np.testing.assert_array_equal(src.reader("fly").T_cam_lidar, M)
+    s = src.sample(0)
+    assert s["events"].shape == (240, 320, 2) and int(s["pose_index"]) == 1
+    np.testing.assert_allclose(s["intrinsics"], [226.38, 226.15, 173.64 - 13, 133.73 - 10],
+                               rtol=1e-6)
+    # a view is flagged exactly when its depth input is empty (here all 5 points are in view)
+    for k in range(len(src)):
+        s = src.sample(k)
+        assert bool(s["view_ok"]) == bool((s["depth"] > 0).any())
