@@ -40,6 +40,17 @@ def test_preprocess_writes_resumes_and_matches(tmp_path):
     assert stats["frames"] == 1 and stats["maps"] == 0 and stats["skipped"] == 5
     assert victim.exists()
     assert not list((tmp_path / "cache").rglob("*.tmp*"))
+    # a time surface from the batched cache equals the one-window path (padding changes nothing)
+    from evloc_jax.data.samples import event_frame
+
+    ts_cfg = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=4,
+                  representation="ts")
+    preprocess(ts_cfg, chunk=4, progress=False)
+    for i in (4, 5):
+        cached = cache.load(cache.item_path(ts_cfg.cache_dir, "tiny", "left", "frames_ts", i))
+        single, empty = event_frame(seq.event_window(i), "ts", 48, 64)
+        assert not empty and abs(cached.max() - 1.0) < 1e-6
+        np.testing.assert_allclose(cached, single, rtol=1e-6, atol=1e-7)
 
 
 def test_evloc_preprocess_command(tmp_path, capsys):
