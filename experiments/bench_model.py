@@ -7,7 +7,7 @@
 Forward: test mode (batch 1, 24 iterations). Training step: batch 2, 12 iterations, RAFT sequence
 loss (gamma 0.8) against a random target on a random mask, gradients, AdamW (lr 4e-5, wd 1e-4,
 eps 1e-8) with global-norm clipping 1.0, batch-norm statistics updated. Inputs are random; the
-time does not depend on values. Prints one table row per (size, mode).
+time does not depend on values. Prints one markdown table row per (size, mode) as soon as it is measured.
 """
 
 from __future__ import annotations
@@ -77,6 +77,7 @@ def bench(size, args):
     fwd = jax.jit(lambda v, d, e: model.apply(v, d, e, iters=args.test_iters).flow_up[-1])
     c, m, _ = _timed(fwd, (variables, d1, e1), args.repeats)
     rows.append((f"{h}x{w}", f"forward b1 it{args.test_iters}", n_params, c, m))
+    _print_row(rows[-1])
 
     b = 2
     d2 = jnp.asarray(rng.uniform(size=(b, h, w, 1)), jnp.float32)
@@ -103,7 +104,13 @@ def bench(size, args):
     c, m, out = _timed(train, (params, bstats, opt_state, jax.random.PRNGKey(1)), args.repeats)
     assert np.isfinite(float(out[-1]))
     rows.append((f"{h}x{w}", f"train b{b} it{args.train_iters}", n_params, c, m))
+    _print_row(rows[-1])
     return rows
+
+
+def _print_row(row) -> None:
+    size, mode, n, c, m = row
+    print(f"| {size} | {mode} | {n:,} | {c:.1f} | {m:.3f} |", flush=True)
 
 
 def main(argv=None) -> int:
@@ -120,13 +127,10 @@ def main(argv=None) -> int:
     sizes = [(256, 320)] if args.small else [(600, 960), (256, 320)]
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__},"
           f" oam={args.oam}, remat={args.remat}, repeats={args.repeats}")
-    rows = []
+    print("| size | mode | params | compile s | median step s |")
+    print("|---|---|---|---|---|", flush=True)
     for size in sizes:
-        rows += bench(size, args)
-    print(f"| size | mode | params | compile s | median step s |")
-    print(f"|---|---|---|---|---|")
-    for size, mode, n, c, m in rows:
-        print(f"| {size} | {mode} | {n:,} | {c:.1f} | {m:.3f} |")
+        bench(size, args)
     return 0
 
 

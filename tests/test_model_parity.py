@@ -1,7 +1,6 @@
 """Parity with the authors' PyTorch release: same weights, same inputs, same flows."""
 
 import numpy as np
-import pytest
 
 from evloc_jax.models import count_params, release
 
