@@ -65,8 +65,8 @@ def load_model(ckpt, cfg=None):
     Args:
         ckpt: path of a ``.pth`` file or of a checkpoint folder.
         cfg: an ``evloc_jax.config.Config``; for orbax it fixes the network (default: the
-            checkpoint's own config); for a ``.pth`` with the OAM its ``data.crop`` is the image
-            size. A checkpoint that does not fit the configured network raises ValueError.
+            checkpoint's own config); for a ``.pth`` its ``model.corr_radius`` and (OAM)
+            ``data.crop`` complete what the file's shapes say. A checkpoint that does not fit the configured network raises ValueError.
     Returns:
         model: ``EventDepthRAFT``; variables: ``{"params", "batch_stats"}`` (numpy / jax arrays).
     """
@@ -76,8 +76,11 @@ def load_model(ckpt, cfg=None):
     if path.is_file():
         from evloc_jax.models import release
 
-        image_size = tuple(cfg.data.crop) if cfg is not None else None
-        return release.load(path, image_size=image_size)
+        # the state_dict fixes every size but the lookup radius (and the OAM's input size)
+        sd = release.read_state_dict(path)
+        extra = {} if cfg is None else {"image_size": tuple(cfg.data.crop),
+                                        "corr_radius": int(cfg.model.corr_radius)}
+        return release.state_dict_to_variables(sd, release.infer_config(sd, **extra), source=str(path))
 
     import jax
 
@@ -96,3 +99,22 @@ def load_model(ckpt, cfg=None):
     if batch_stats:
         variables["batch_stats"] = batch_stats
     return model, variables
+
+
+def resolve_config(ckpt, config_path=None, overrides=()):
+    """The experiment config for a checkpoint: ``config_path`` when given, else the one an orbax
+    checkpoint was written with, else (a ``.pth`` without a config file) the defaults."""
+    from evloc_jax.config import Config, config_from_dict, config_to_dict, load_config
+
+    if config_path:
+        return load_config(config_path, overrides=list(overrides))
+    path = Path(ckpt)
+    cfg = checkpoint_config(path) if path.is_dir() else Config()
+    if overrides:
+        from evloc_jax.config import _apply_override  # noqa: PLC2701 - same parsing as --set
+
+        raw = config_to_dict(cfg)
+        for o in overrides:
+            _apply_override(raw, o)
+        cfg = config_from_dict(raw, f"{ckpt} (with overrides {list(overrides)})")
+    return cfg

@@ -1,0 +1,108 @@
+"""``evloc demo``: simulate a held-out sequence, localise its frames, print the before/after table.
+
+On a fresh install: a small synthetic sequence (M3ED layout, ``data.synthetic.simulate_sequence``,
+seeded, left camera) is written to ``--out``/data, its test split (perturbation CSV generated
+from the seed) is localised with the shipped checkpoint (``DEFAULT_CKPT``, or ``--ckpt``), and
+the evaluation (``pose.evaluate``) writes the table, ``samples.csv``, ``summary.json``,
+``errors.png`` and overlays to ``--out`` (default ``./evloc_demo``).
+
+The network and data settings come from the checkpoint's own config (an orbax checkpoint saves
+it; ``--config`` for a ``.pth``). The simulated camera defaults to ``DEMO_SIMULATION``, which must
+match the data the shipped checkpoint was trained on.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "simulate a small held-out sequence and localise it with the shipped checkpoint"
+
+# the one place that names the shipped checkpoint (an orbax checkpoint folder or a .pth)
+DEFAULT_CKPT = Path(__file__).resolve().parent / "assets" / "demo_checkpoint"
+# simulated camera and flight of the demo (SimulationConfig fields); keep in step with the
+# training data of DEFAULT_CKPT
+DEMO_SIMULATION = {"width": 160, "height": 120, "duration": 2.0}
+DEMO_SEQUENCE = "demo_heldout"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ckpt", default=str(DEFAULT_CKPT),
+                        help="checkpoint (orbax folder or .pth; default: the shipped one)")
+    parser.add_argument("--config", default=None, help="experiment TOML (default: the checkpoint's)")
+    parser.add_argument("--out", default="evloc_demo", help="output folder (default ./evloc_demo)")
+    parser.add_argument("--seed", type=int, default=2024,
+                        help="seed of the simulated sequence and its perturbations (held out)")
+    parser.add_argument("--width", type=int, default=DEMO_SIMULATION["width"], help="image width, px")
+    parser.add_argument("--height", type=int, default=DEMO_SIMULATION["height"], help="image height, px")
+    parser.add_argument("--duration", type=float, default=DEMO_SIMULATION["duration"],
+                        help="seconds simulated (10 poses per second)")
+    parser.add_argument("--margin", type=int, default=2, help="poses skipped at each end")
+    parser.add_argument("--iters", type=int, default=None, help="RAFT iterations (default eval.iters)")
+    parser.add_argument("--overlays", type=int, default=4, help="samples drawn as overlays")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def check_checkpoint(path) -> Path:
+    """The checkpoint path, or FileNotFoundError saying how to get one."""
+    path = Path(path)
+    if not path.exists():
+        shipped = path == DEFAULT_CKPT
+        raise FileNotFoundError(
+            f"demo checkpoint {path} does not exist"
+            + (" (the shipped checkpoint is missing from this install: reinstall evloc-jax, or "
+               "train one with `evloc simulate` + `evloc train --config configs/synthetic_small.toml` "
+               "and pass --ckpt runs/synthetic_small)" if shipped else
+               ": pass --ckpt with a training run folder, its checkpoints/ folder or a .pth"))
+    return path
+
+
+def simulate(out_dir: Path, args, representation: str):
+    """Simulate the demo sequence into ``out_dir`` (left camera only); returns its name."""
+    from tqdm import tqdm
+
+    from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
+
+    sim = SimulationConfig(width=args.width, height=args.height, duration=args.duration,
+                           right_camera=False, grayscale=representation == "grayscale")
+    with tqdm(total=sim.duration, disable=args.no_progress, desc="simulate",
+              unit="s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}]") as bar:
+        simulate_sequence(out_dir, DEMO_SEQUENCE, sim, seed=args.seed,
+                          progress=lambda ds: bar.update(ds))
+    return DEMO_SEQUENCE
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import time
+
+    from evloc_jax.pose.evaluate import evaluate, model_predictor
+    from evloc_jax.pose.weights import load_model, resolve_config
+
+    start = time.time()
+    ckpt = check_checkpoint(args.ckpt)
+    cfg = resolve_config(ckpt, args.config)
+    crop = tuple(cfg.data.crop)
+    if crop[0] > args.height or crop[1] > args.width:
+        raise ValueError(f"the checkpoint's crop {crop[0]}x{crop[1]} does not fit the simulated "
+                         f"{args.height}x{args.width} image: raise --height/--width")
+    out = Path(args.out)
+    data_dir = out / "data"
+    name = simulate(data_dir, args, cfg.data.representation)
+    # the perturbations belong to this simulation: generated afresh from the seed with it
+    csv = data_dir / f"{name}_seed{args.seed}_perturbations.csv"
+    csv.unlink(missing_ok=True)
+    data = dataclasses.replace(cfg.data, root=str(data_dir), test_sequence=name, test_camera="left",
+                               test_perturbations=str(csv), perturbation_seed=args.seed,
+                               margin=args.margin, cache_dir="", num_workers=0)
+    cfg = dataclasses.replace(cfg, data=data)
+    model, variables = load_model(ckpt, cfg)
+    iters = cfg.eval.iters if args.iters is None else int(args.iters)
+    result = evaluate(cfg, model_predictor(model, variables, iters), out_dir=out,
+                      overlays=args.overlays, progress=not args.no_progress,
+                      title=f"evloc demo: simulated held-out sequence (seed {args.seed}), {ckpt.name}, "
+                            f"{iters} iterations")
+    print(result.table)
+    print(f"wrote {result.files['csv']}, {result.files['summary']}, {result.files['errors_plot']} "
+          f"and {len(result.files['overlays'])} overlays in {out} ({time.time() - start:.0f} s)")
+    return 0

@@ -1,0 +1,326 @@
+"""Evaluation (pose.evaluate, report, plots, weights) and the `evloc evaluate` / `evloc localize`
+commands, on a tiny simulated sequence (64 x 48 pixels, 11 poses, 7 test samples).
+
+Event frames are written to the cache (random frames): the flow predictors used here either
+ignore them (oracles) or only need the shapes right (a random tiny network), and the cache path
+keeps these tests independent of the events package.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+W, H, NAME = 64, 48, "tiny_eval"
+MODEL = {"feature_dim": 32, "hidden_dim": 16, "context_dim": 16, "corr_levels": 2, "corr_radius": 2}
+
+
+def toml_value(v):
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def write_toml(path: Path, sections: dict) -> Path:
+    lines = []
+    for name, values in sections.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {toml_value(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory):
+    """A simulated sequence, cached random event frames, a config (TOML + object)."""
+    from evloc_jax.config import load_config
+    from evloc_jax.data import cache
+    from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
+
+    root = tmp_path_factory.mktemp("eval")
+    sim = SimulationConfig(width=W, height=H, duration=1.0, right_camera=False, grayscale=False)
+    simulate_sequence(root / "data", NAME, sim, seed=3)
+    rng = np.random.default_rng(0)
+    for i in range(11):
+        cache.save_atomic(cache.item_path(root / "cache", NAME, "left", "frames_tsts", i),
+                          rng.random((H, W, 2)).astype(np.float32))
+    data = {"root": str(root / "data"), "train_sequences": [NAME], "test_sequence": NAME,
+            "margin": 2, "crop": [H, W], "cache_dir": str(root / "cache"),
+            "test_perturbations": str(root / "perturbations.csv"), "batch_size": 1}
+    path = write_toml(root / "tiny.toml", {"data": data, "model": MODEL,
+                                           "eval": {"iters": 2, "out_dir": str(root / "results")}})
+    return {"root": root, "toml": path, "cfg": load_config(path), "data": data}
+
+
+def dense_oracle(max_depth: float):
+    """Flow of every depth pixel to where its 3D point lands under the true perturbation S,
+    written in plain numpy (SPEC 5: x_true = S X_init), + 0.5 px so that the truncation of
+    SPEC 10 rounds to the nearest pixel instead of biasing by half a pixel."""
+
+    def predict(batch):
+        out = np.zeros(batch["flow"].shape, np.float32)
+        for j in range(len(out)):
+            fx, fy, cx, cy = batch["intrinsics"][j].astype(np.float64)
+            z = batch["depth"][j, ..., 0].astype(np.float64) * max_depth
+            v, u = np.nonzero(z > 0)
+            X = np.stack([(u - cx) / fx * z[v, u], (v - cy) / fy * z[v, u], z[v, u]], -1)
+            S = batch["perturbation"][j].astype(np.float64)
+            Y = X @ S[:3, :3].T + S[:3, 3]
+            out[j, v, u, 0] = fx * Y[:, 0] / Y[:, 2] + cx - u + 0.5
+            out[j, v, u, 1] = fy * Y[:, 1] / Y[:, 2] + cy - v + 0.5
+        return out
+
+    return predict
+
+
+def angle_deg(R):
+    return np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
+
+
+def perturbation_matrices(path):
+    from evloc_jax.geometry.se3 import params_to_transform, read_perturbations
+
+    return np.asarray(params_to_transform(np.asarray(read_perturbations(path), np.float32)), np.float64)
+
+
+def test_oracle_flow_gives_near_zero_errors_and_writes_outputs(tiny_set, tmp_path):
+    from evloc_jax.pose.evaluate import evaluate
+
+    cfg = tiny_set["cfg"]
+    res = evaluate(cfg, dense_oracle(cfg.data.max_depth), out_dir=tmp_path, overlays=2, progress=False)
+    rec, s = res.records, res.summary
+    assert len(rec["id"]) == 7 and s["evaluated"] == 7 and s["empty_views"] == 0
+    # initial errors: the perturbation itself, |t| of S^-1 = |t| and the angle of R (numpy)
+    S = perturbation_matrices(tiny_set["data"]["test_perturbations"])
+    np.testing.assert_allclose(rec["init_t_cm"], np.linalg.norm(S[:, :3, 3], axis=1) * 100, rtol=1e-4)
+    np.testing.assert_allclose(rec["init_r_deg"], angle_deg(S[:, :3, :3]), atol=2e-3)
+    assert s["initial"]["t_mean_cm"] > 20 and s["initial"]["r_mean_deg"] > 2
+    # the oracle's pose: near zero against ~40 cm / ~5 deg initial errors
+    assert rec["success"].all() and s["outliers"] == 0
+    assert rec["ref_t_cm"].max() < 1.0 and rec["ref_r_deg"].max() < 0.3, (rec["ref_t_cm"], rec["ref_r_deg"])
+    assert s["refined"]["t_median_cm"] == pytest.approx(np.median(rec["ref_t_cm"]))
+    assert s["successes_only"]["refined"] == s["refined"]
+    # files: CSV rows = samples, JSON = summary, PNGs readable
+    with open(res.files["csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 7 and [int(r["id"]) for r in rows] == list(range(7))
+    assert {int(r["pose_index"]) for r in rows} == set(range(2, 9))
+    np.testing.assert_allclose([float(r["ref_t_cm"]) for r in rows], rec["ref_t_cm"], rtol=1e-5)
+    assert json.loads(Path(res.files["summary"]).read_text()) == json.loads(json.dumps(s))
+    import matplotlib.image as mpimg
+
+    assert len(res.files["overlays"]) == 2
+    for png in [res.files["errors_plot"], *res.files["overlays"]]:
+        img = mpimg.imread(png)
+        assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100 and img.std() > 0.01
+    assert "initial" in res.table and "refined" in res.table and "outliers 0" in res.table
+
+
+def test_target_flow_oracle_epe_f1_and_limit(tiny_set):
+    """The target flow itself scores EPE 0 / F1 0; a zero flow scores the mean target magnitude
+    over the masked pixels (numpy, pixel-weighted), and F1 = share of pixels with |target| > 3."""
+    from evloc_jax.data.samples import SampleSource
+    from evloc_jax.pose.evaluate import evaluate
+
+    cfg = tiny_set["cfg"]
+    source = SampleSource(cfg.data, "test")
+    exact = evaluate(cfg, lambda b: b["flow"], limit=3, overlays=0, progress=False, source=source)
+    assert len(exact.records["id"]) == 3
+    assert exact.summary["epe_px"] == 0.0 and exact.summary["f1_percent"] == 0.0
+    zero = evaluate(cfg, lambda b: np.zeros_like(b["flow"]), limit=3, overlays=0, progress=False,
+                    source=source)
+    mags, over3 = [], []
+    for k in range(3):
+        smp = source.sample(k)
+        m = np.linalg.norm(smp["flow"].astype(np.float64), axis=-1)[smp["mask"]]
+        mags.append(m)
+    mags = np.concatenate(mags)
+    assert zero.summary["epe_px"] == pytest.approx(mags.mean(), rel=1e-5)
+    assert zero.summary["f1_percent"] == pytest.approx(100 * np.mean(mags > 3), rel=1e-5)
+    np.testing.assert_array_equal(zero.records["flow_pixels"], exact.records["flow_pixels"])
+
+
+def test_reference_metric_and_empty_views(tiny_set, tmp_path):
+    """metric="reference": a (near) perfect estimate scores |(I - R) t| (SPEC 11, numpy), rotation
+    as "exact". A perturbation that turns the camera around gives an empty view: counted, listed,
+    not in the statistics, no crash."""
+    import dataclasses
+
+    from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
+    from evloc_jax.pose.evaluate import evaluate
+
+    cfg = tiny_set["cfg"]
+    params = np.asarray(read_perturbations(tiny_set["data"]["test_perturbations"]))
+    params[1, 4] = np.pi  # ry = 180 deg: the initial camera looks away from the room's map
+    csv_path = tmp_path / "turned.csv"
+    write_perturbations(csv_path, params)
+    cfg2 = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, test_perturbations=str(csv_path)))
+    oracle = dense_oracle(cfg.data.max_depth)
+    ex = evaluate(cfg2, oracle, limit=3, overlays=0, progress=False, metric="exact")
+    ref = evaluate(cfg2, oracle, limit=3, overlays=0, progress=False, metric="reference")
+    for r in (ex, ref):
+        assert r.summary["empty_views"] == 1 and r.summary["evaluated"] == 2
+        assert r.records["view_ok"].tolist() == [True, False, True]
+        assert "empty views 1" in r.table
+    assert ref.summary["metric"] == "reference" and ex.summary["metric"] == "exact"
+    S = perturbation_matrices(csv_path)[[0, 2]]
+    expected = np.linalg.norm(S[:, :3, 3] - np.einsum("nij,nj->ni", S[:, :3, :3], S[:, :3, 3]), axis=1) * 100
+    got = ref.records["ref_t_cm"][[0, 2]]
+    np.testing.assert_allclose(got, expected, atol=1.0)
+    assert expected.min() > 2.0 and ex.records["ref_t_cm"][[0, 2]].max() < 1.0
+    np.testing.assert_allclose(ref.records["ref_r_deg"], ex.records["ref_r_deg"], atol=1e-4)
+    np.testing.assert_allclose(ref.records["init_t_cm"], ex.records["init_t_cm"], rtol=1e-5)
+
+
+def test_refined_depth_is_the_true_view_for_a_perfect_estimate(tiny_set):
+    """SPEC 5 direction: with S_est = S the refined view is the true one, with S_est = I it is the
+    initial view, i.e. the sample's depth input (computed by data/geometry independently)."""
+    from evloc_jax.data.samples import SampleSource
+    from evloc_jax.pose.evaluate import local_map, refined_and_true_depth
+
+    cfg = tiny_set["cfg"]
+    source = SampleSource(cfg.data, "test")
+    smp = source.sample(0)
+    points = local_map(source, source.ids[0])
+    S = smp["perturbation"].astype(np.float64)
+    d_init_view, d_true = refined_and_true_depth(points, S, np.eye(4), smp["intrinsics"], H, W, cfg.data)
+    depth_input = smp["depth"][..., 0] * cfg.data.max_depth
+    assert (depth_input > 0).sum() > 100
+    same = np.isclose(d_init_view, depth_input, atol=1e-3)
+    assert same.mean() > 0.99
+    d_ref, d_true2 = refined_and_true_depth(points, S, S, smp["intrinsics"], H, W, cfg.data)
+    np.testing.assert_array_equal(d_true, d_true2)
+    assert np.isclose(d_ref, d_true, atol=1e-3).mean() > 0.99
+    assert not np.isclose(d_init_view, d_true, atol=1e-3).mean() > 0.9  # the poses do differ
+
+
+def random_checkpoint(cfg, directory: Path, seed: int = 0):
+    """An orbax checkpoint (training.checkpoint layout) of a tiny randomly initialised network
+    (values drawn in numpy on the shapes from jax.eval_shape: no compiled init)."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from evloc_jax.config import model_config
+    from evloc_jax.models import EventDepthRAFT, init_variables
+    from evloc_jax.training.checkpoint import Checkpointer
+    from evloc_jax.training.state import TrainState
+
+    model = EventDepthRAFT(model_config(cfg))
+    shapes = jax.eval_shape(lambda k: init_variables(model, k), jax.random.PRNGKey(0))
+    rng = np.random.default_rng(seed)
+    variables = jax.tree_util.tree_map_with_path(
+        lambda p, s: (np.ones(s.shape, s.dtype) if "var" in jax.tree_util.keystr(p)
+                      else (0.05 * rng.standard_normal(s.shape)).astype(s.dtype)), shapes)
+    tx = optax.sgd(1e-3)
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
+                       batch_stats=variables["batch_stats"], opt_state=tx.init(variables["params"]),
+                       rng=jnp.zeros(2, jnp.uint32), tx=tx)
+    Checkpointer(directory / "checkpoints").save(state, config=cfg)
+    return model, variables
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tiny_set):
+    path = tiny_set["root"] / "run"
+    model, variables = random_checkpoint(tiny_set["cfg"], path)
+    return path, model, variables
+
+
+def test_load_model_orbax_and_pth(tiny_set, tiny_ckpt, tmp_path):
+    import jax
+
+    from evloc_jax.config import model_config
+    from evloc_jax.models import release
+    from evloc_jax.pose.weights import checkpoint_config, load_model
+
+    path, _, variables = tiny_ckpt
+    cfg = tiny_set["cfg"]
+    assert checkpoint_config(path) == cfg and checkpoint_config(path / "checkpoints") == cfg
+    same = lambda a, b: jax.tree.all(jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), y), a, b))
+    for c in (cfg, None):
+        _, v = load_model(path, c)
+        assert same(v, variables)
+    pth = tmp_path / "tiny.pth"
+    release.export(pth, variables, model_config(cfg))
+    model, v = load_model(pth, cfg)
+    assert model.config.feature_dim == 32 and model.config.corr_radius == 2 and same(v, variables)
+    with pytest.raises(FileNotFoundError, match="no best/ or latest/"):
+        load_model(tmp_path, cfg)
+
+
+def test_evaluate_command_with_a_tiny_network(tiny_set, tiny_ckpt, tmp_path, capsys):
+    from evloc_jax.cli import main
+
+    path, _, _ = tiny_ckpt
+    out = tmp_path / "res"
+    rc = main(["evaluate", "--config", str(tiny_set["toml"]), "--ckpt", str(path), "--out", str(out),
+               "--limit", "2", "--metric", "reference", "--overlays", "1", "--no-progress"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "refined" in text and "metric reference" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["samples"] == 2 and summary["metric"] == "reference"
+    assert summary["outliers"] + summary["successes"] == 2 and summary["epe_px"] > 0
+    with open(out / "samples.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 and all(float(r["epe"]) > 0 for r in rows)
+    for r in rows:  # an outlier keeps its initial pose
+        if r["success"] == "0":
+            assert r["ref_t_cm"] == r["init_t_cm"]
+    assert (out / "errors.png").stat().st_size > 1000 and len(list((out / "overlays").glob("*.png"))) == 1
+    assert main(["evaluate", "--config", str(tiny_set["toml"]), "--ckpt", str(tmp_path / "nope")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
+    """`evloc localize` from a frame + a world-frame map + the initial camera pose: the JSON's
+    refined pose is T_world_init @ inv(S) and S is rigid; the camera-frame map gives the same S."""
+    from evloc_jax.cli import main
+    from evloc_jax.data.m3ed import M3EDSequence
+
+    path, _, _ = tiny_ckpt
+    seq = M3EDSequence(tiny_set["data"]["root"], NAME)
+    calib = seq.calib("left")
+    points_cam = seq.local_map(4, "left")
+    rng = np.random.default_rng(5)
+    frame = rng.random((H, W, 2)).astype(np.float32)
+    np.save(tmp_path / "frame.npy", frame)
+    T_world_init = np.eye(4)
+    T_world_init[:3, 3] = [1.0, -2.0, 0.5]
+    c, s = np.cos(0.3), np.sin(0.3)
+    T_world_init[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    world = points_cam @ T_world_init[:3, :3].T + T_world_init[:3, 3]
+    np.save(tmp_path / "map_world.npy", world)
+    np.save(tmp_path / "map_cam.npy", points_cam)
+    np.savetxt(tmp_path / "pose.txt", T_world_init)
+    intr = ",".join(str(v) for v in calib.intrinsics)
+    common = ["localize", "--frame", str(tmp_path / "frame.npy"), "--intrinsics", intr,
+              "--ckpt", str(path), "--iters", "2"]
+    rc = main(common + ["--map", str(tmp_path / "map_world.npy"), "--pose", str(tmp_path / "pose.txt"),
+                        "--out", str(tmp_path / "a.json")])
+    assert rc == 0, capsys.readouterr().err
+    a = json.loads((tmp_path / "a.json").read_text())
+    S = np.asarray(a["S_init_to_refined"])
+    np.testing.assert_allclose(S[:3, :3] @ S[:3, :3].T, np.eye(3), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(a["T_world_cam_refined"]), T_world_init @ np.linalg.inv(S),
+                               atol=1e-9)
+    assert a["crop"] == [H, W] and a["num_matches"] > 0 and "T_world_cam_refined" in capsys.readouterr().out
+    rc = main(common + ["--map", str(tmp_path / "map_cam.npy"), "--out", str(tmp_path / "b.json")])
+    assert rc == 0
+    b = json.loads((tmp_path / "b.json").read_text())
+    np.testing.assert_allclose(np.asarray(b["S_init_to_refined"]), S, atol=1e-4)
+    # bad input: one clear line, exit 2
+    assert main(["localize", "--frame", str(tmp_path / "frame.npy"), "--map", str(tmp_path / "map_cam.npy"),
+                 "--ckpt", str(path)]) == 2
+    assert "--intrinsics" in capsys.readouterr().err
+    assert main(common + ["--map", str(tmp_path / "map_cam.npy"), "--crop", "96,64"]) == 2
+    assert "larger than" in capsys.readouterr().err
