@@ -49,7 +49,10 @@ def test_pure_translation_gives_the_analytic_flow():
     t = np.array([du * Z / INTR.fx, dv * Z / INTR.fy, 0.0])
     S = np.asarray(se3.make_transform(np.eye(3), t), np.float32)
     pts = plane(Z)
-    out = target_flow(pts, np.ones(len(pts), bool), S, INTR, H, W)
+    # Padded to the 4000 points of scene() with invalid slots (shares the compiled functions).
+    valid = np.r_[np.ones(len(pts), bool), np.zeros(4000 - len(pts), bool)]
+    pts = np.concatenate([pts, np.full((4000 - len(pts), 3), np.nan, np.float32)])
+    out = target_flow(pts, valid, S, INTR, H, W)
     # X_init = X_true - t: the point at true pixel (c, r) sits at (c - 5, r - 3) initially, so the
     # initial pixels of columns 0..W-6 and rows 0..H-4 all have flow (5, 3) and nothing else does.
     expected = np.zeros((H, W), bool)
@@ -57,7 +60,7 @@ def test_pure_translation_gives_the_analytic_flow():
     np.testing.assert_array_equal(out.mask, expected)
     np.testing.assert_array_equal(np.asarray(out.flow)[expected], np.tile([du, dv], (expected.sum(), 1)))
     np.testing.assert_allclose(np.asarray(out.depth)[expected], Z, rtol=1e-6)
-    fl = target_flow_float(pts, np.ones(len(pts), bool), S, INTR, H, W)
+    fl = target_flow_float(pts, valid, S, INTR, H, W)
     np.testing.assert_array_equal(fl.mask, expected)
     np.testing.assert_allclose(np.asarray(fl.flow)[expected], np.tile([du, dv], (expected.sum(), 1)), atol=1e-4)
 
@@ -81,7 +84,7 @@ def test_flow_agrees_with_per_point_projection(seed):
         x, y, z = pts[i].astype(np.float64)
         ut, vt = int(INTR.fx * x / z + INTR.cx), int(INTR.fy * y / z + INTR.cy)
         assert (ut - c, vt - r) == tuple(flow[r, c])
-    assert np.all(flow[~mask] == 0) or np.all(np.linalg.norm(flow[~mask], axis=-1)[np.any(flow[~mask] != 0, -1)] >= 400)
+    assert np.all(flow[~mask] == 0)  # small perturbation: no flow reaches 400 px
     fl = target_flow_float(pts, valid, S.astype(np.float32), INTR, H, W)
     kept = mask & np.asarray(fl.mask)
     assert np.abs(np.asarray(fl.flow)[kept] - flow[kept]).max() < 1.0 + 1e-4  # truncation only
@@ -102,6 +105,11 @@ def test_float_flow_gradient_matches_finite_differences():
         fd = np.array([(f(p0 + eps * e) - f(p0 - eps * e)) / (2 * eps) for e in np.eye(6)])
         assert np.all(np.isfinite(g)) and np.abs(g).max() > 1.0
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-4)
+        # NaN in padded (invalid) slots changes neither the flow nor the gradient (no NaN leak).
+        pts_nan = pts.at[0].set(jnp.nan).at[7].set(jnp.nan)
+        valid_nan = valid.at[0].set(False).at[7].set(False)
+        g_nan = jax.grad(lambda p: jnp.sum(w * target_flow_float(pts_nan, valid_nan, se3.params_to_transform(p), INTR, H, W).flow))(p0)
+        assert np.all(np.isfinite(g_nan))
 
 
 def test_empty_view_and_vmap():

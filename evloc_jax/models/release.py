@@ -144,8 +144,9 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
     except zipfile.BadZipFile as e:
         raise ValueError(f"{path}: not a complete zip archive ({e}); the file is truncated or "
                          f"corrupt, or a legacy (pre-1.6) torch file: re-save it with torch.save")
-    except (EOFError, pickle.UnpicklingError) as e:
-        raise ValueError(f"{path}: corrupt data.pkl ({e})")
+    except (EOFError, pickle.UnpicklingError, TypeError, KeyError, IndexError, AttributeError,
+            struct.error) as e:
+        raise ValueError(f"{path}: corrupt data.pkl ({type(e).__name__}: {e})")
     return _unwrap(obj, path)
 
 
@@ -207,10 +208,10 @@ def _expected(config: RAFTConfig):
     """[(collection, path, torch_key, flax shape)] for a config, without allocating."""
     import jax
 
-    from evloc_jax.models.raft import EventDepthRAFT, init_variables
+    from evloc_jax.models.raft import EventDepthRAFT, variable_shapes
 
     model = EventDepthRAFT(config)
-    shapes = jax.eval_shape(lambda k: init_variables(model, k), jax.random.PRNGKey(0))
+    shapes = variable_shapes(model)
     out = []
     for coll in ("params", "batch_stats"):
         flat = jax.tree_util.tree_flatten_with_path(shapes.get(coll, {}))[0]
