@@ -48,23 +48,30 @@ def test_same_seed_gives_bit_identical_parameters():
     assert not same(a.params, c.params)  # the seed matters (init and dropout)
 
 
+def loader(batches, seed=0):
+    """The project's input pipeline over the samples of ``batches`` (2 per batch, shuffled)."""
+    from evloc_jax.data.pipeline import ArrayDataset, Loader
+
+    arrays = {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}
+    return Loader(ArrayDataset(arrays), batch_size=2, seed=seed, shuffle=True)
+
+
 def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
     cfg = tiny_config(train={"epochs": 2, "schedule": "onecycle", "warmup": 0.3})
     batches = synthetic_batches(3)
-    n = 3  # steps per epoch
-    full = train_and_evaluate(cfg, tmp_path / "full", model=StandIn(), train_iter=ListIterator(batches),
-                              steps_per_epoch=n, progress=False)
-    half = train_and_evaluate(cfg, tmp_path / "split", model=StandIn(),
-                              train_iter=ListIterator(batches), steps_per_epoch=n, max_steps=n,
+    n = 3  # steps per epoch (6 samples, 2 per batch)
+    full = train_and_evaluate(cfg, tmp_path / "full", model=StandIn(), train_iter=loader(batches),
                               progress=False)
+    half = train_and_evaluate(cfg, tmp_path / "split", model=StandIn(), train_iter=loader(batches),
+                              max_steps=n, progress=False)
     assert int(half.step) == n
     with pytest.raises(ValueError, match="already holds checkpoints"):
-        train_and_evaluate(cfg, tmp_path / "split", model=StandIn(), train_iter=ListIterator(batches),
-                           steps_per_epoch=n, progress=False)
-    it = ListIterator(batches)
+        train_and_evaluate(cfg, tmp_path / "split", model=StandIn(), train_iter=loader(batches),
+                           progress=False)
+    it = loader(batches)
     rest = train_and_evaluate(cfg, tmp_path / "split", model=StandIn(), train_iter=it,
-                              steps_per_epoch=n, resume=True, progress=False)
-    assert it.position == 2 * n  # the iterator continued where the checkpoint left it
+                              resume=True, progress=False)
+    assert it.state()["epoch"] == 2  # the pipeline continued where the checkpoint left it
     assert int(rest.step) == int(full.step) == 2 * n
     assert same(full.params, rest.params) and same(full.opt_state, rest.opt_state)
     assert same(full.batch_stats, rest.batch_stats)

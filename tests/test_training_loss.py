@@ -81,3 +81,12 @@ def test_f1_needs_both_conditions():
 def test_shape_mismatch_is_a_clear_error():
     with pytest.raises(ValueError, match="do not agree"):
         sequence_loss(jnp.zeros((2, 1, 4, 4, 2)), jnp.zeros((1, 4, 5, 2)), jnp.zeros((1, 4, 4), bool))
+
+
+def test_nan_outside_the_mask_does_not_leak():
+    target = jnp.zeros((1, 2, 2, 2)).at[0, 0, 0].set(jnp.nan)
+    preds = jnp.ones((2, 1, 2, 2, 2))
+    mask = jnp.ones((1, 2, 2), bool).at[0, 0, 0].set(False)
+    loss, m = sequence_loss(preds, target, mask, 0.8)
+    np.testing.assert_allclose(float(loss), 1.8 * np.sqrt(2), rtol=1e-5)
+    assert np.isfinite(float(m["epe"]))

@@ -80,7 +80,8 @@ def synthetic_batches(n: int, batch_size: int = 2, height: int = 16, width: int 
 
 
 class ListIterator:
-    """An endless iterator over a list of batches with a JSON-able state (like the pipeline's)."""
+    """An endless iterator over a list of batches with a JSON-able state (the protocol of
+    evloc_jax.data.pipeline.Loader: state() / restore(dict))."""
 
     def __init__(self, batches):
         self.batches = batches
@@ -97,10 +98,10 @@ class ListIterator:
     def __len__(self):
         return len(self.batches)
 
-    def get_state(self) -> dict:
+    def state(self) -> dict:
         return {"position": self.position}
 
-    def set_state(self, state: dict) -> None:
+    def restore(self, state: dict) -> None:
         self.position = int(state["position"])
 
 

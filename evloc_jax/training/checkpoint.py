@@ -59,7 +59,7 @@ class Checkpointer:
             json.dumps(extra)
         except (TypeError, ValueError) as err:
             raise ValueError(f"checkpoint extra data (config, iterator state) is not JSON: {err}; "
-                             "the data pipeline's get_state() must return plain values") from None
+                             "the data pipeline's state() must return plain values") from None
         step = int(jax.device_get(state.step))
         args = ocp.args.Composite(state=ocp.args.StandardSave(state.to_dict()),
                                   extra=ocp.args.JsonSave(extra))

@@ -1,10 +1,11 @@
 """The training loop: ``train_and_evaluate(config, workdir, model=..., train_iter=..., val_iter=...)``.
 
 Model-agnostic: the model (a flax module with the EventDepthRAFT call contract) and the data are
-arguments. ``train_iter`` is an iterator of batches (dicts of host arrays, see steps.py); its
-length per epoch is ``steps_per_epoch`` (default ``len(train_iter)``); if it has
-``get_state() -> dict`` and ``set_state(dict)`` its position is saved with each checkpoint and
-restored on resume (otherwise a resumed run skips the batches already seen). ``val_iter`` is an
+arguments. ``train_iter`` is an endless iterator of batches (dicts of host arrays, see steps.py),
+e.g. ``evloc_jax.data.pipeline.Loader``; its length per epoch is ``steps_per_epoch`` (default
+``train_iter.steps_per_epoch``, else ``len(train_iter)``); if it has ``state() -> dict`` and
+``restore(dict)`` its position is saved with each checkpoint and restored on resume (otherwise a
+resumed run skips the batches already seen). ``val_iter`` is an
 iterable of batches, or a callable returning one, walked once per validation.
 
 Files under ``workdir``: ``config.json`` (the resolved config), ``metrics.jsonl`` (one JSON object
@@ -94,6 +95,8 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     if steps_per_epoch is None:
+        steps_per_epoch = getattr(train_iter, "steps_per_epoch", None)
+    if steps_per_epoch is None:
         try:
             steps_per_epoch = len(train_iter)
         except TypeError:
@@ -116,9 +119,9 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
     if restored is not None:
         state, extra = restored
         best_epe = extra.get("best_epe", math.inf) or math.inf
-        if extra.get("data_state") is not None and hasattr(train_iter, "set_state"):
-            train_iter.set_state(extra["data_state"])
-        elif not hasattr(train_iter, "set_state"):
+        if extra.get("data_state") is not None and hasattr(train_iter, "restore"):
+            train_iter.restore(extra["data_state"])
+        elif not hasattr(train_iter, "restore"):
             for _ in range(int(state.step)):
                 next(train_iter)
     elif config.train.init_from:
@@ -130,7 +133,7 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
     train_step, eval_step = _compiled_steps(model, config, mesh)
     lr_fn = learning_rate_schedule(config.train, steps_per_epoch)
     log_path = workdir / "metrics.jsonl"
-    data_state = (lambda: train_iter.get_state()) if hasattr(train_iter, "get_state") else (lambda: None)
+    data_state = (lambda: train_iter.state()) if hasattr(train_iter, "state") else (lambda: None)
     last_saved = ckpt.latest_step()
 
     def save(step):

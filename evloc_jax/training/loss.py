@@ -25,8 +25,9 @@ def flow_metrics(pred, target, mask) -> dict:
     mag = jnp.sqrt(jnp.sum(target**2, axis=-1))
     # EPE / |target| > 0.05 written without a division (|target| may be 0 outside the mask)
     outlier = (epe > 3.0) & (epe > 0.05 * mag)
+    epe = jnp.where(mask, epe, 0.0)
     return {
-        "epe": jnp.sum(epe * valid) / denom,
+        "epe": jnp.sum(epe) / denom,
         "f1": 100.0 * jnp.sum(outlier * valid) / denom,
         "1px": jnp.sum((epe < 1.0) * valid) / denom,
         "3px": jnp.sum((epe < 3.0) * valid) / denom,
@@ -56,7 +57,8 @@ def sequence_loss(flow_preds, target, mask, gamma: float = 0.8):
     # gamma^(n-i-1) for i = 0..n-1: the last iteration weighs 1
     weights = gamma ** jnp.arange(n - 1, -1, -1, dtype=jnp.float32)
     err = jnp.sqrt(jnp.sum((flow_preds - target) ** 2, axis=-1))  # (iters, B, H, W)
-    per_iter = jnp.sum(err * valid, axis=(1, 2, 3)) / (jnp.sum(valid, axis=(1, 2, 3)) + 1e-5)
+    err = jnp.where(mask, err, 0.0)  # NaN/inf outside the mask must not leak (0 * NaN = NaN)
+    per_iter = jnp.sum(err, axis=(1, 2, 3)) / (jnp.sum(valid, axis=(1, 2, 3)) + 1e-5)
     loss = jnp.sum(weights * per_iter)
     metrics = flow_metrics(flow_preds[-1], target[-1], mask[-1])
     metrics["loss"] = loss

@@ -16,6 +16,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from evloc_jax.training.loss import flow_metrics, sequence_loss
@@ -29,7 +30,10 @@ def select_batch(batch: dict) -> dict:
     missing = [k for k in BATCH_KEYS[:4] if k not in batch]
     if missing:
         raise ValueError(f"batch lacks {', '.join(missing)}; a batch needs depth, events, flow, mask")
-    return {k: batch[k] for k in BATCH_KEYS if k in batch}
+    out = {k: batch[k] for k in BATCH_KEYS if k in batch}
+    if "batch_valid" in batch:  # padding samples of a last, partial batch (data.pipeline) count not
+        out["mask"] = np.asarray(out["mask"]) & np.asarray(batch["batch_valid"])[:, None, None]
+    return out
 
 
 def train_step_fn(model, cfg):

@@ -48,6 +48,10 @@ def oam_targets(aux, batch: dict, *, mode: str, kernel: int, threshold: float,
     to_new = S_new @ se3.invert_transform(S)[None]  # X_true -> X_new
     points_new = se3.transform_points(to_new, jnp.broadcast_to(batch["points"], S_new.shape[:2] + batch["points"].shape[1:]))
 
+    # samples without a view (data: view_ok False) carry zero intrinsics and no valid point
+    intrinsics = batch["intrinsics"]
+    intrinsics = jnp.where(intrinsics[:, :1] > 0, intrinsics, jnp.array([1.0, 1.0, 0.0, 0.0]))
+
     def one(points, valid, s, intr):
         out = fn(points, valid, s, Intrinsics.from_array(intr), height, width,
                  kernel=kernel, threshold=threshold, max_flow=max_flow)
@@ -55,7 +59,7 @@ def oam_targets(aux, batch: dict, *, mode: str, kernel: int, threshold: float,
 
     per_batch = jax.vmap(one, in_axes=(0, 0, 0, 0))
     per_iter = jax.vmap(per_batch, in_axes=(0, None, 0, None))
-    flow, mask = per_iter(points_new, batch["valid"], S_new, batch["intrinsics"])
+    flow, mask = per_iter(points_new, batch["valid"], S_new, intrinsics)
     if mode == "stop":
         flow = jax.lax.stop_gradient(flow)
     return flow, mask
