@@ -19,11 +19,13 @@ def same(a, b):
 def run_steps(model, cfg, batches, n, seed=None):
     keys = seed_keys(cfg.seed if seed is None else seed)
     state = create_train_state(model, cfg, keys["init"], train_rng=keys["train"])
-    step = make_train_step(model, cfg)
+    step = make_train_step(model, cfg)  # cached per (model, cfg): other tests may share it
+    traces = step._cache_size()
     losses = []
     for i in range(n):
         state, m = step(state, select_batch(batches[i % len(batches)]))
         losses.append(float(m["loss"]))
+    assert step._cache_size() <= traces + 1  # one compilation serves every step
     return state, losses
 
 
