@@ -235,6 +235,9 @@ def main(argv=None) -> int:
         else:
             print(f"| {name:42s} | {rate / 1e6:10.3f} | {rate / base:11.1f}x |")
     print("baselines: TSTS rows vs the Python loop, TS and voxel rows vs numpy")
+    if rows[3][1]:
+        print(f"TSTS scan / numba loop: {rows[0][1] / rows[3][1]:.2f}x (one window), "
+              f"{rows[1][1] / rows[3][1]:.2f}x (vmapped batch)")
     print("compile / first-call seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in compile_s.items()))
     return 0
 

@@ -19,14 +19,13 @@ def _voxel_grid(x, y, t_rel, p, valid, *, height, width, bins):
     b0 = jnp.floor(tn)
     pol = jnp.where(valid, 2.0 * (p > 0) - 1.0, 0.0)  # +1 / -1; padding adds 0
     base = (y * width + x) * bins
-    idx, val = [], []
-    for b in (b0, b0 + 1.0):  # the two nearest bins, weight max(0, 1 - |b - tn|)
-        ok = (b >= 0) & (b <= bins - 1)
-        idx.append(jnp.where(ok, base + b.astype(jnp.int32), 0))
-        val.append(jnp.where(ok, pol * jnp.maximum(0.0, 1.0 - jnp.abs(b - tn)), 0.0))
     n_out = height * width * bins
-    idx = jnp.clip(jnp.concatenate(idx), 0, n_out - 1)  # in bounds by construction: no checks in XLA
-    flat = jnp.zeros((n_out,), jnp.float32).at[idx].add(jnp.concatenate(val), mode="promise_in_bounds")
+    flat = jnp.zeros((n_out,), jnp.float32)
+    for b in (b0, b0 + 1.0):  # the two nearest bins, weight max(0, 1 - |b - tn|); two scatters beat one of 2N
+        ok = (b >= 0) & (b <= bins - 1)
+        idx = jnp.clip(jnp.where(ok, base + b.astype(jnp.int32), 0), 0, n_out - 1)  # in bounds: no checks
+        val = jnp.where(ok, pol * jnp.maximum(0.0, 1.0 - jnp.abs(b - tn)), 0.0)
+        flat = flat.at[idx].add(val, mode="promise_in_bounds")
     return flat.reshape(height, width, bins)
 
 
