@@ -186,3 +186,33 @@ def test_cli_simulate_writes_sequences(tmp_path, capsys):
     assert rc == 0
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == sorted(f"synthetic_{k}{s}" for k in range(2) for s in ("_data.h5", "_global.pcd", "_pose_gt.h5"))
+
+
+def test_the_m3ed_reader_reads_a_simulated_sequence(seq):
+    """The data helper's M3ED reader takes the files unchanged: calib, windows, local maps, frames."""
+    m3ed = pytest.importorskip("evloc_jax.data.m3ed")
+    s = m3ed.M3EDSequence(seq.data.parent, "tiny")
+    try:
+        assert s.num_poses == 4
+        cal = s.calib("right")
+        np.testing.assert_allclose(cal.intrinsics, TINY.intrinsics)
+        win = s.event_window(2, "left")
+        with h5py.File(seq.data) as f:
+            t = f["prophesee/left/t"][()]
+        n_expected = int(((t > 100_000) & (t <= 200_000)).sum())  # SPEC 1: (t_i - 100 ms, t_i]
+        assert len(win.t) == n_expected
+        local = s.local_map(2, "left")
+        world = build_world(TINY, 1)
+        T_W_C = world.flight.camera_poses(np.array([0.0, 0.2]))
+        X_L0 = read_pcd_xyz(seq.global_pcd).astype(np.float64)
+        X_W = X_L0 @ (T_W_C[0] @ world.T_C_L)[:3, :3].T + (T_W_C[0] @ world.T_C_L)[:3, 3]
+        T_L2_W = np.linalg.inv(T_W_C[1] @ world.T_C_L)  # the true LiDAR frame at pose 2
+        X_L2 = X_W @ T_L2_W[:3, :3].T + T_L2_W[:3, 3]
+        keep = (X_L2[:, 0] > -1) & (X_L2[:, 0] < 10) & (X_L2[:, 1] > -5) & (X_L2[:, 1] < 5)
+        want = X_L2[keep] @ world.T_C_L[:3, :3].T + world.T_C_L[:3, 3]
+        assert local.shape == want.shape and 0 < len(want) < len(X_L0)
+        np.testing.assert_allclose(local, want, atol=1e-4)
+        assert s.has_grayscale("left")
+        assert s.grayscale(2).size == 48 * 64
+    finally:
+        s.close()
