@@ -45,6 +45,7 @@ class SimulationConfig:
     max_log_step: float = 1.0
     min_render_dt_us: int = 100
     max_render_dt_us: int = 10_000
+    refine_tile_px: int = 16
     speed: float = 1.0
     orbit_radius: float | None = None
     wobble_deg: float = 4.0
@@ -90,6 +91,8 @@ class SimulationConfig:
         need(self.max_log_step > 0, f"max_log_step {self.max_log_step}", "use > 0 (1.0 = one step)")
         need(0 < self.min_render_dt_us <= self.max_render_dt_us, "render interval bounds are wrong",
              "use 0 < min_render_dt_us <= max_render_dt_us")
+        need(self.refine_tile_px >= 0, f"refine_tile_px {self.refine_tile_px} is negative",
+             "use 0 (whole-frame renders) or a tile size in pixels, e.g. 16")
         need(self.speed >= 0, f"speed {self.speed} m/s is negative", "use >= 0 (0: hovering)")
         need(self.orbit_radius is None or self.orbit_radius > 0, f"orbit_radius {self.orbit_radius}",
              "use > 0 or None")

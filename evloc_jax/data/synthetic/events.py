@@ -63,36 +63,53 @@ class EventCamera:
         """Events in (t0, t1] for log intensity going linearly from L0 to L1 (both (H, W))."""
         if self.ref is None:
             raise ValueError("EventCamera.step before reset: call reset(first_render) first")
+        pix = np.arange(self.height * self.width)
+        xs, ys, ts, ps = [], [], [], []
+        self.crossings(pix, np.ravel(L0), np.ravel(L1), t0_us, t1_us, xs, ys, ts, ps)
+        self.noise(t0_us, t1_us, xs, ys, ts, ps)
+        return self.batch(xs, ys, ts, ps, t0_us, t1_us)
+
+    def crossings(self, pix, L0, L1, t0_us, t1_us, xs, ys, ts, ps) -> None:
+        """Append the threshold crossings of pixels ``pix`` (n,) flat ids (each at most once)
+        whose log intensity goes linearly from L0 to L1 (n,) over (t0, t1] (scalars or (n,) us),
+        updating their reference and refractory state; times are float us, unsorted."""
+        pix = np.asarray(pix, np.int64)
+        ref = self.ref.ravel()[pix]
         L0 = np.asarray(L0, np.float64)
         L1 = np.asarray(L1, np.float64)
+        t0 = np.broadcast_to(np.asarray(t0_us, np.float64), pix.shape)
+        span = np.broadcast_to(np.asarray(t1_us, np.float64), pix.shape) - t0
+        c_pos, c_neg = self.c_pos.ravel()[pix], self.c_neg.ravel()[pix]
         dl = L1 - L0
-        n_pos = np.where(L1 > self.ref, np.floor((L1 - self.ref) / self.c_pos), 0).astype(np.int64)
-        n_neg = np.where(L1 < self.ref, np.floor((self.ref - L1) / self.c_neg), 0).astype(np.int64)
-        xs, ys, ts, ps = [], [], [], []
-        for n, c, sign, pol in ((n_pos, self.c_pos, 1.0, 1), (n_neg, self.c_neg, -1.0, 0)):
+        n_pos = np.where(L1 > ref, np.floor((L1 - ref) / c_pos), 0).astype(np.int64)
+        n_neg = np.where(L1 < ref, np.floor((ref - L1) / c_neg), 0).astype(np.int64)
+        for n, c, sign, pol in ((n_pos, c_pos, 1.0, 1), (n_neg, c_neg, -1.0, 0)):
             idx = np.flatnonzero(n)
             if idx.size == 0:
                 continue
-            n_i, c_i, ref_i = n.ravel()[idx], c.ravel()[idx], self.ref.ravel()[idx]
-            l0_i, dl_i = L0.ravel()[idx], dl.ravel()[idx]
+            n_i, c_i, ref_i = n[idx], c[idx], ref[idx]
+            l0_i, dl_i, t0_i, span_i = L0[idx], dl[idx], t0[idx], span[idx]
             safe = np.where(dl_i == 0, 1.0, dl_i)
-            last = self.last_t.ravel()[idx]
+            last = self.last_t.ravel()[pix[idx]]
             for k in range(1, int(n_i.max()) + 1):  # loop over crossing number, vector over pixels
                 m = n_i >= k
                 level = ref_i[m] + sign * k * c_i[m]
                 frac = np.clip((level - l0_i[m]) / safe[m], 0.0, 1.0)
-                t_k = t0_us + frac * (t1_us - t0_us)
+                t_k = t0_i[m] + frac * span_i[m]
                 keep = t_k - last[m] >= self.refractory
                 sel = np.flatnonzero(m)[keep]
                 last[sel] = t_k[keep]
-                pix = idx[sel]
-                xs.append(pix % self.width)
-                ys.append(pix // self.width)
+                p_sel = pix[idx[sel]]
+                xs.append(p_sel % self.width)
+                ys.append(p_sel // self.width)
                 ts.append(t_k[keep])
                 ps.append(np.full(sel.size, pol, np.int8))
-            self.last_t.ravel()[idx] = last
-        self.ref += n_pos * self.c_pos - n_neg * self.c_neg
-        self._noise(t0_us, t1_us, xs, ys, ts, ps)
+            self.last_t.ravel()[pix[idx]] = last
+        self.ref.ravel()[pix] = ref + n_pos * c_pos - n_neg * c_neg
+
+    @staticmethod
+    def batch(xs, ys, ts, ps, t0_us: float, t1_us: float) -> EventBatch:
+        """The collected events as one EventBatch sorted by t (rounded to us, kept in (t0, t1])."""
         if not ts:
             z = np.zeros(0)
             return EventBatch(z.astype(np.uint16), z.astype(np.uint16), z.astype(np.int64), z.astype(np.int8))
@@ -104,7 +121,7 @@ class EventCamera:
             t=t[order], p=np.concatenate(ps).astype(np.int8)[order],
         )
 
-    def _noise(self, t0_us, t1_us, xs, ys, ts, ps) -> None:
+    def noise(self, t0_us, t1_us, xs, ys, ts, ps) -> None:
         """Append background-activity and hot-pixel events in (t0, t1] to the lists."""
         dt_s = (t1_us - t0_us) * 1e-6
         n_ba = self.rng.poisson(self.noise_rate * self.height * self.width * dt_s) if self.noise_rate else 0

@@ -204,3 +204,68 @@ def render_depth(arrays, T_W_C, intr, *, height, width):
     dirs = _rays(T_W_C, jnp.asarray(intr, jnp.float32), height, width, 1)
     t, box = _nearest_hit(arrays, T_W_C[:3, 3], dirs)
     return t.reshape(height, width), box.reshape(height, width)  # dirs have unit z: t = depth
+
+
+def psf_halo(ss: int, psf_sigma: float) -> int:
+    """Blur radius in sub-samples of the PSF applied by ``_finish`` (0 without a PSF)."""
+    return int(np.ceil(3 * psf_sigma * ss)) if psf_sigma > 0 else 0
+
+
+@partial(jax.jit, static_argnames=("height", "width", "ss", "tile", "halo"))
+def _tile_rays(T_W_C, intr, corners, *, height, width, ss, tile, halo):
+    """World-frame ray directions (K, n*n, 3), n = tile*ss + 2*halo, of the sub-samples of K
+    square tiles (top-left pixels ``corners`` (K, 2) int32 [row, col]) grown by ``halo``
+    sub-samples; each tile has its own pose T_W_C (K, 4, 4). Sub-samples outside the image are
+    clamped to its border (the edge replication of ``_blur``)."""
+    fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
+    a = jnp.arange(tile * ss + 2 * halo)
+    rows = jnp.clip(corners[:, 0:1] * ss - halo + a, 0, height * ss - 1).astype(jnp.float32)
+    cols = jnp.clip(corners[:, 1:2] * ss - halo + a, 0, width * ss - 1).astype(jnp.float32)
+    yc = (((rows + 0.5) / ss - 0.5 - cy) / fy)[:, :, None]  # (K, n, 1)
+    xc = (((cols + 0.5) / ss - 0.5 - cx) / fx)[:, None, :]  # (K, 1, n)
+    R = T_W_C[:, :3, :3]
+    d = [R[:, i, 0, None, None] * xc + R[:, i, 1, None, None] * yc + R[:, i, 2, None, None] for i in range(3)]
+    return jnp.stack(d, axis=-1).reshape(corners.shape[0], -1, 3)
+
+
+_nearest_hit_tiles = jax.jit(jax.vmap(_nearest_hit, in_axes=(None, 0, 0)))
+_hit_local_tiles = jax.jit(jax.vmap(_hit_local, in_axes=(None, 0, 0, 0, 0)))
+
+
+@partial(jax.jit, static_argnames=("tile", "ss", "psf_sigma"))
+def _finish_tiles(intensity, *, tile, ss, psf_sigma):
+    """(K, n, n) sub-sample intensities of grown tiles -> (K, tile, tile) log intensity: the same
+    PSF blur as ``_finish`` (valid part only, the halo supplies the neighbours), box filter, log."""
+    halo = psf_halo(ss, psf_sigma)
+    if halo:
+        x = np.arange(-halo, halo + 1)
+        k = np.exp(-0.5 * (x / (psf_sigma * ss)) ** 2)
+        k = jnp.asarray(k / k.sum(), jnp.float32)
+        m = tile * ss
+        rows = sum(k[i] * intensity[:, :, i : i + m] for i in range(2 * halo + 1))
+        intensity = sum(k[i] * rows[:, i : i + m, :] for i in range(2 * halo + 1))
+    K = intensity.shape[0]
+    intensity = intensity.reshape(K, tile, ss, tile, ss).mean(axis=(2, 4))
+    return jnp.log(intensity + LOG_EPS)
+
+
+def render_tiles(arrays, T_W_C, intr, corners, *, height, width, tile, ss=2, psf_sigma=0.0):
+    """Log intensity (K, tile, tile) float32 of K square image tiles, each seen at its own pose.
+
+    T_W_C: (K, 4, 4) camera-to-world poses; corners: (K, 2) int top-left pixel [row, col] of each
+    tile; the image is height x width (pixels of a tile beyond it are border-clamped rays, not
+    image pixels). Equals the matching pixels of ``render_log_intensity`` (to float rounding):
+    each tile's sub-samples are cast with a halo of the PSF radius so the blur sees the same
+    neighbours. K is a dynamic size: pad it to a few bucket sizes to bound recompiles.
+    """
+    halo = psf_halo(ss, psf_sigma)
+    T_W_C = jnp.asarray(T_W_C, jnp.float32)
+    corners = jnp.asarray(corners, jnp.int32)
+    dirs = _tile_rays(T_W_C, jnp.asarray(intr, jnp.float32), corners, height=height, width=width,
+                      ss=ss, tile=tile, halo=halo)
+    origins = T_W_C[:, :3, 3]
+    t, box = _nearest_hit_tiles(arrays, origins, dirs)
+    p_local, half = _hit_local_tiles(arrays, origins, dirs, t, box)
+    intensity = shade(arrays, box.reshape(-1), p_local.reshape(-1, 3), half.reshape(-1, 3))
+    n = tile * ss + 2 * halo
+    return _finish_tiles(intensity.reshape(-1, n, n), tile=tile, ss=ss, psf_sigma=float(psf_sigma))

@@ -24,6 +24,7 @@ import numpy as np
 from evloc_jax.data.synthetic.config import SimulationConfig
 from evloc_jax.data.synthetic.events import EventCamera
 from evloc_jax.data.synthetic.lidar import sample_map
+from evloc_jax.data.synthetic.refine import refine_interval, segment_events, tile_pixels, to_tiles
 from evloc_jax.data.synthetic.scene import Scene, make_scene
 from evloc_jax.data.synthetic.trajectory import (
     Flight, _euler_zyx, check_flight, default_orbit_radius, lidar_to_camera, make_flight, right_to_left)
@@ -95,8 +96,93 @@ def _render_fn(world: World, config: SimulationConfig, T_off: np.ndarray):
     return render
 
 
+def _tile_render_fn(world: World, config: SimulationConfig, T_off: np.ndarray):
+    import jax.numpy as jnp
+
+    from evloc_jax.data.synthetic.refine import bucket
+    from evloc_jax.data.synthetic.render import render_tiles, scene_arrays
+
+    arrays = scene_arrays(world.scene)
+    intr = jnp.asarray(config.intrinsics, jnp.float32)
+    tile = config.refine_tile_px
+    nx = -(-config.width // tile)
+
+    def render(tile_ids: np.ndarray, t_us: np.ndarray) -> np.ndarray:
+        k = tile_ids.size
+        K = bucket(k)
+        ids = np.zeros(K, np.int64)
+        ids[:k] = tile_ids
+        t = np.zeros(K)
+        t[:k] = t_us * 1e-6
+        T = world.flight.camera_poses(t) @ T_off
+        corners = np.stack([ids // nx * tile, ids % nx * tile], axis=1)
+        L = render_tiles(arrays, T, intr, corners, height=config.height, width=config.width,
+                         tile=tile, ss=config.supersample, psf_sigma=config.psf_sigma_px)
+        return np.asarray(L)[:k]
+
+    return render
+
+
 def simulate_camera(world: World, config: SimulationConfig, T_off: np.ndarray, rng: np.random.Generator,
                     sink: Callable, progress: Callable[[float], None] | None = None) -> dict:
+    """Events of one camera (T_W_cam = T_W_C @ T_off) into ``sink(batch, t_us)``; returns render
+    statistics. ``config.refine_tile_px > 0``: per-tile refinement (``simulate_camera_tiles``),
+    else the whole-frame adaptive loop (``simulate_camera_frames``)."""
+    if config.refine_tile_px > 0:
+        return simulate_camera_tiles(world, config, T_off, rng, sink, progress)
+    return simulate_camera_frames(world, config, T_off, rng, sink, progress)
+
+
+def simulate_camera_tiles(world: World, config: SimulationConfig, T_off: np.ndarray,
+                          rng: np.random.Generator, sink: Callable,
+                          progress: Callable[[float], None] | None = None) -> dict:
+    """Per-tile refinement (see ``refine.py``): full frames every ``max_render_dt_us``; tiles in
+    which a pixel changes by more than ``max_log_step * contrast`` are bisected (down to
+    ``min_render_dt_us``) and only they are re-rendered. ``sink(batch, t_us)`` gets each coarse
+    interval's events. Returns statistics: renders (full frames), tile_renders, intervals
+    (accepted tile segments), floor_intervals (segments still above the step at the floor),
+    max_log_change (largest pixel change over the other segments), full_frame_equivalent
+    (renders + tile_renders * tile pixels / image pixels)."""
+    render = _render_fn(world, config, T_off)
+    render_t = _tile_render_fn(world, config, T_off)
+    tile = config.refine_tile_px
+    cam = EventCamera(config.height, config.width, contrast=config.contrast,
+                      contrast_sigma=config.contrast_sigma, refractory_us=config.refractory_us,
+                      noise_rate_hz=config.noise_rate_hz, hot_pixels=config.hot_pixels,
+                      hot_pixel_rate_hz=config.hot_pixel_rate_hz, rng=rng)
+    pixels = tile_pixels(config.height, config.width, tile)
+    valid = (pixels >= 0).reshape(-1, tile, tile)
+    end = int(round(config.duration * 1e6))
+    step = config.max_log_step * config.contrast
+    F_prev = render(0)
+    cam.reset(F_prev)
+    F_prev = to_tiles(F_prev.astype(np.float32), tile)
+    t, n_render, n_tiles, n_seg, n_floor, max_change = 0, 1, 0, 0, 0, 0.0
+    while t < end:
+        t_next = min(t + config.max_render_dt_us, end)
+        F_next = to_tiles(render(t_next).astype(np.float32), tile)
+        n_render += 1
+        seg, k = refine_interval(render_t, F_prev, F_next, t, t_next, tile=tile, step=step,
+                                 min_dt_us=config.min_render_dt_us, valid=valid)
+        n_tiles += k
+        n_seg += seg.tile.size
+        n_floor += int(seg.floor.sum())
+        ok = ~seg.floor
+        if ok.any():
+            d = np.where(valid[seg.tile[ok]], np.abs(seg.Lb[ok] - seg.La[ok]), 0.0)
+            max_change = max(max_change, float(d.max()))
+        sink(segment_events(cam, seg, pixels, t, t_next), t_next)
+        if progress is not None:
+            progress((t_next - t) * 1e-6)
+        t, F_prev = t_next, F_next
+    ffe = n_render + n_tiles * tile * tile / (config.width * config.height)
+    return {"renders": n_render, "tile_renders": n_tiles, "intervals": n_seg, "floor_intervals": n_floor,
+            "max_log_change": max_change, "full_frame_equivalent": ffe}
+
+
+def simulate_camera_frames(world: World, config: SimulationConfig, T_off: np.ndarray,
+                           rng: np.random.Generator, sink: Callable,
+                           progress: Callable[[float], None] | None = None) -> dict:
     """Adaptive render loop of one camera (T_W_cam = T_W_C @ T_off); ``sink(batch, t_us)`` gets
     each interval's events.
 
