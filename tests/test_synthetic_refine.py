@@ -1,0 +1,76 @@
+"""Per-tile temporal refinement: tiles equal full renders, the one-step rule, brute-force events."""
+
+import dataclasses
+
+import numpy as np
+
+from evloc_jax.data.synthetic import SimulationConfig
+from evloc_jax.data.synthetic.refine import refine_interval, tile_pixels, to_tiles
+from evloc_jax.data.synthetic.render import render_log_intensity, render_tiles, scene_arrays
+from evloc_jax.data.synthetic.simulate import _render_fn, _tile_render_fn, build_world, simulate_camera
+
+CFG = SimulationConfig(width=40, height=36, duration=0.1, right_camera=False, grayscale=False,
+                       noise_rate_hz=0.0, refine_tile_px=16)
+
+
+def test_tiles_at_their_own_poses_equal_full_renders():
+    world = build_world(CFG, 3)
+    arrays = scene_arrays(world.scene)
+    times = np.array([0.0, 0.031, 0.077])
+    T = world.flight.camera_poses(times)
+    corners = np.array([[0, 0], [16, 32], [32, 16]])  # the last two stick out of the 40 x 36 image
+    tiles = np.asarray(render_tiles(arrays, T, CFG.intrinsics, corners, height=36, width=40, tile=16,
+                                    ss=2, psf_sigma=1.0))
+    for k, (r, c) in enumerate(corners):
+        full = np.asarray(render_log_intensity(arrays, T[k], CFG.intrinsics, height=36, width=40, ss=2,
+                                               psf_sigma=1.0))
+        h, w = min(16, 36 - r), min(16, 40 - c)
+        np.testing.assert_allclose(tiles[k, :h, :w], full[r:r + h, c:c + w], atol=1e-5)
+
+
+def test_refinement_keeps_every_pixel_within_one_step():
+    cfg = dataclasses.replace(CFG, width=64, height=48)
+    world = build_world(cfg, 3)
+    render, render_t = _render_fn(world, cfg, np.eye(4)), _tile_render_fn(world, cfg, np.eye(4))
+    valid = (tile_pixels(48, 64, 16) >= 0).reshape(-1, 16, 16)
+    t0, t1 = 40_000, 50_000
+    F0, F1 = (to_tiles(render(t).astype(np.float32), 16) for t in (t0, t1))
+    step = cfg.contrast * cfg.max_log_step
+    seg, n = refine_interval(render_t, F0, F1, t0, t1, tile=16, step=step, min_dt_us=100, valid=valid)
+    assert n > 0 and seg.tile.size > F0.shape[0]  # something was refined
+    assert not seg.floor.any()
+    change = np.where(valid[seg.tile], np.abs(seg.Lb - seg.La), 0).max(axis=(1, 2))
+    assert change.max() <= step  # the rule, per pixel, on consecutive samples
+    for k in range(F0.shape[0]):  # each tile's segments chain from t0 to t1
+        s = seg.tile == k
+        np.testing.assert_array_equal(seg.ta[s][1:], seg.tb[s][:-1])
+        assert seg.ta[s][0] == t0 and seg.tb[s][-1] == t1
+        np.testing.assert_array_equal(seg.La[s][1:], seg.Lb[s][:-1])
+    # the refined samples are the images at their times (independent full renders)
+    inner = np.flatnonzero((seg.ta > t0) & (seg.tile == seg.tile[np.argmax(seg.ta > t0)]))
+    for i in inner[:3]:
+        full = to_tiles(render(int(seg.ta[i])).astype(np.float32), 16)[seg.tile[i]]
+        np.testing.assert_allclose(seg.La[i], full, atol=1e-5)
+
+
+def _events(world, cfg):
+    got = []
+    stats = simulate_camera(world, cfg, np.eye(4), np.random.default_rng(0), lambda b, t: got.append(b))
+    cat = lambda k: np.concatenate([getattr(b, k) for b in got]).astype(np.int64)
+    return stats, cat("x"), cat("y"), cat("t"), cat("p")
+
+
+def test_events_match_a_brute_force_fine_step_render():
+    cfg = dataclasses.replace(CFG, width=48, height=32, duration=0.04, pose_rate_hz=100.0,
+                              refractory_us=0, max_log_step=0.25, speed=3.0)
+    world = build_world(cfg, 3)
+    _, xa, ya, ta, pa = _events(world, cfg)
+    brute = dataclasses.replace(cfg, refine_tile_px=0, max_log_step=100.0, min_render_dt_us=20,
+                                max_render_dt_us=20)  # every 20 us, no adaptivity
+    stats_b, xb, yb, tb, pb = _events(world, brute)
+    assert stats_b["renders"] == 2001 and tb.size > 100
+    assert np.all(np.diff(ta) >= 0)
+    assert abs(ta.size - tb.size) <= 0.05 * tb.size
+    key_a, key_b = (ya * 48 + xa) * 2 + pa, (yb * 48 + xb) * 2 + pb
+    near = [np.abs(ta[key_a == k] - t).min(initial=10**9) for k, t in zip(key_b, tb)]
+    assert np.mean(np.array(near) <= 500) >= 0.9, np.percentile(near, [50, 90])
