@@ -59,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
             report: dict = {}
             paths = simulate_sequence(args.out, name, config, s, progress=lambda ds: bar.update(int(round(ds * 1e6))),
                                       report=report)
-            counts = ", ".join(f"{cam} {r['events']} events / {r['renders']} renders" for cam, r in report.items())
+            counts = ", ".join(f"{cam} {r['events']} events / {r['renders']} renders"
+                               + (f" + {r['tile_renders']} tile renders" if "tile_renders" in r else "")
+                               for cam, r in report.items())
             bar.write(f"{name}: {paths.data.name}, {paths.pose_gt.name}, {paths.global_pcd.name} ({counts})")
     return 0

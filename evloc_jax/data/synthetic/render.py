@@ -50,23 +50,48 @@ def face_lambert(scene: Scene) -> np.ndarray:
     return (AMBIENT + (1.0 - AMBIENT) * lam).reshape(-1)
 
 
-@jax.jit
-def _nearest_hit(arrays, origin, dirs):
+AXIS_ALIGNED, YAW, GENERAL = 0, 1, 2
+
+
+def box_kinds(arrays) -> tuple[int, ...]:
+    """Static structure of each box's rotation: AXIS_ALIGNED (R = I), YAW (about z only) or
+    GENERAL; lets the slab test skip the exact zero / one terms (same result, fewer operations)."""
+    R = np.asarray(arrays["rotation"])
+    kinds = []
+    for r in R:
+        if np.array_equal(r, np.eye(3)):
+            kinds.append(AXIS_ALIGNED)
+        elif np.array_equal(r[2], [0, 0, 1]) and np.array_equal(r[:, 2], [0, 0, 1]):
+            kinds.append(YAW)
+        else:
+            kinds.append(GENERAL)
+    return tuple(kinds)
+
+
+def _nearest_hit_body(arrays, origin, dirs, kinds):
     """Nearest hit distance t (N,) along dirs (N, 3) from origin (3,) and the hit box (N,) int32.
 
     The loop over boxes is unrolled (B is small) and written per component, so XLA fuses the slab
-    test into one elementwise pass over the rays. Misses (impossible inside the room) give _FAR.
+    test into one elementwise pass over the rays; ``kinds`` (``box_kinds``) drops the rotation
+    terms that are exactly 0 or 1 and shares the reciprocals of the world-frame components.
+    Misses (impossible inside the room) give _FAR.
     """
     R, c, h, inside = arrays["rotation"], arrays["center"], arrays["half"], arrays["inside"]
     o_l = jnp.einsum("bji,bj->bi", R, origin[None, :] - c)  # (B, 3) = R^T (o - c)
     d = [dirs[:, 0], dirs[:, 1], dirs[:, 2]]
+    recip = lambda x: 1.0 / jnp.where(jnp.abs(x) < 1e-9, 1e-9, x)
+    inv_world = [recip(x) for x in d]
     best_t = jnp.full(dirs.shape[:1], _FAR, jnp.float32)
     best_b = jnp.zeros(dirs.shape[:1], jnp.int32)
     for b in range(c.shape[0]):
         t_near, t_far = -_FAR, _FAR
         for i in range(3):
-            d_i = R[b, 0, i] * d[0] + R[b, 1, i] * d[1] + R[b, 2, i] * d[2]  # (R^T d)_i
-            inv = 1.0 / jnp.where(jnp.abs(d_i) < 1e-9, 1e-9, d_i)
+            if kinds[b] == AXIS_ALIGNED or (kinds[b] == YAW and i == 2):
+                inv = inv_world[i]
+            elif kinds[b] == YAW:
+                inv = recip(R[b, 0, i] * d[0] + R[b, 1, i] * d[1])
+            else:
+                inv = recip(R[b, 0, i] * d[0] + R[b, 1, i] * d[1] + R[b, 2, i] * d[2])  # (R^T d)_i
             t1 = (-h[b, i] - o_l[b, i]) * inv
             t2 = (h[b, i] - o_l[b, i]) * inv
             t_near = jnp.maximum(t_near, jnp.minimum(t1, t2))
@@ -78,6 +103,26 @@ def _nearest_hit(arrays, origin, dirs):
         best_t = jnp.where(closer, t_b, best_t)
         best_b = jnp.where(closer, b, best_b)
     return best_t, best_b
+
+
+@partial(jax.jit, static_argnames=("kinds",))
+def _nearest_hit_k(arrays, origin, dirs, kinds):
+    return _nearest_hit_body(arrays, origin, dirs, kinds)
+
+
+def _nearest_hit(arrays, origin, dirs):
+    """Nearest hit t (N,) and box (N,) int32 of rays from origin (3,) along dirs (N, 3)."""
+    return _nearest_hit_k(arrays, origin, dirs, box_kinds(arrays))
+
+
+@partial(jax.jit, static_argnames=("kinds",))
+def _nearest_hit_tiles_k(arrays, origins, dirs, kinds):
+    return jax.vmap(lambda o, d: _nearest_hit_body(arrays, o, d, kinds))(origins, dirs)
+
+
+def _nearest_hit_tiles(arrays, origins, dirs):
+    """Per-tile origins (K, 3), dirs (K, n, 3) -> t, box (K, n)."""
+    return _nearest_hit_tiles_k(arrays, origins, dirs, box_kinds(arrays))
 
 
 @jax.jit
@@ -228,7 +273,6 @@ def _tile_rays(T_W_C, intr, corners, *, height, width, ss, tile, halo):
     return jnp.stack(d, axis=-1).reshape(corners.shape[0], -1, 3)
 
 
-_nearest_hit_tiles = jax.jit(jax.vmap(_nearest_hit, in_axes=(None, 0, 0)))
 _hit_local_tiles = jax.jit(jax.vmap(_hit_local, in_axes=(None, 0, 0, 0, 0)))
 
 
