@@ -36,6 +36,9 @@ def scene_arrays(scene: Scene) -> dict[str, jnp.ndarray]:
         # per (box, face) tables, flat index 6 * box + face, one row per parameter
         "texture_t": jnp.asarray(scene.texture.reshape(-1, scene.texture.shape[-1]).T, jnp.float32),
         "lambert": jnp.asarray(face_lambert(scene), jnp.float32),
+        # cos / sin of each face texture's angle (param 4), so no ray evaluates them
+        "texture_cs": jnp.asarray(np.stack([np.cos(scene.texture[..., 4].reshape(-1)),
+                                            np.sin(scene.texture[..., 4].reshape(-1))]), jnp.float32),
     }
 
 
@@ -159,17 +162,20 @@ def _face(p_local, half):
     return face, u, v
 
 
-def texture_albedo(params, u, v):
+def texture_albedo(params, u, v, cos_sin=None):
     """Albedo (N,) of face textures at face coordinates u, v (N,) metres.
 
     params: sequence of N_PARAMS arrays (N,), the texture parameters of each ray's face (see
     ``scene._texture``): two-tone stripes, checkers or blobs (level set of a sum of sinusoids)
-    between albedos a0 and a1, or posters (rectangles of their own albedo on a0).
+    between albedos a0 and a1, or posters (rectangles of their own albedo on a0). cos_sin: the
+    (cos, sin) of the angle param per ray, if precomputed (else evaluated here).
     """
     kind, a0, a1, scale, ang, ph = params[:6]
-    cu, su = jnp.cos(ang), jnp.sin(ang)
+    cu, su = (jnp.cos(ang), jnp.sin(ang)) if cos_sin is None else cos_sin
     ur, vr = u * cu + v * su, -u * su + v * cu
-    stripes = jnp.sin(2 * jnp.pi * ur / scale + ph) > 0
+    phase = ur / scale + ph * (0.5 / np.pi)  # stripes: sin(2 pi phase) > 0, without the sine
+    frac = phase - jnp.floor(phase)
+    stripes = (frac > 0) & (frac < 0.5)
     checkers = (jnp.floor(ur / scale) + jnp.floor(vr / scale)) % 2 == 1
     f = 0.35 / scale
     blob_val = 0.0
@@ -192,7 +198,8 @@ def shade(arrays, box, p_local, half):
     face, u, v = _face(p_local, half)
     k = 6 * box + face
     params = [jnp.take(row, k, mode="clip") for row in arrays["texture_t"]]  # fast scalar gathers
-    return texture_albedo(params, u, v) * jnp.take(arrays["lambert"], k, mode="clip")
+    cos_sin = [jnp.take(row, k, mode="clip") for row in arrays["texture_cs"]]
+    return texture_albedo(params, u, v, cos_sin) * jnp.take(arrays["lambert"], k, mode="clip")
 
 
 @partial(jax.jit, static_argnames=("height", "width", "ss"))
