@@ -7,7 +7,7 @@ the evaluation (``pose.evaluate``) writes the table, ``samples.csv``, ``summary.
 ``errors.png`` and overlays to ``--out`` (default ``./evloc_demo``).
 
 The network and data settings come from the checkpoint's own config (an orbax checkpoint saves
-it; ``--config`` for a ``.pth``). The simulated camera defaults to ``DEMO_SIMULATION``, which must
+it; a ``.pth`` uses the TOML of the same stem beside it, or ``--config``). The simulated camera defaults to ``DEMO_SIMULATION``, which must
 match the data the shipped checkpoint was trained on.
 """
 
@@ -18,8 +18,9 @@ from pathlib import Path
 
 HELP = "simulate a small held-out sequence and localise it with the shipped checkpoint"
 
-# the one place that names the shipped checkpoint (an orbax checkpoint folder or a .pth)
-DEFAULT_CKPT = Path(__file__).resolve().parent / "assets" / "demo_checkpoint"
+# the one place that names the shipped checkpoint: a release-style .pth (one file, so that
+# package-data "assets/*" installs it) with its experiment config beside it (demo_small.toml)
+DEFAULT_CKPT = Path(__file__).resolve().parent / "assets" / "demo_small.pth"
 # simulated camera and flight of the demo (SimulationConfig fields); keep in step with the
 # training data of DEFAULT_CKPT
 DEMO_SIMULATION = {"width": 160, "height": 120, "duration": 2.0}

@@ -204,7 +204,7 @@ def test_refined_depth_is_the_true_view_for_a_perfect_estimate(tiny_set):
 
 def random_checkpoint(cfg, directory: Path, seed: int = 0):
     """An orbax checkpoint (training.checkpoint layout) of a tiny randomly initialised network
-    (values drawn in numpy on the shapes from jax.eval_shape: no compiled init)."""
+    (models.init_variables draws on the host: no compiled init)."""
     import jax
     import jax.numpy as jnp
     import optax
@@ -215,11 +215,7 @@ def random_checkpoint(cfg, directory: Path, seed: int = 0):
     from evloc_jax.training.state import TrainState
 
     model = EventDepthRAFT(model_config(cfg))
-    shapes = jax.eval_shape(lambda k: init_variables(model, k), jax.random.PRNGKey(0))
-    rng = np.random.default_rng(seed)
-    variables = jax.tree_util.tree_map_with_path(
-        lambda p, s: (np.ones(s.shape, s.dtype) if "var" in jax.tree_util.keystr(p)
-                      else (0.05 * rng.standard_normal(s.shape)).astype(s.dtype)), shapes)
+    variables = init_variables(model, jax.random.PRNGKey(seed))
     tx = optax.sgd(1e-3)
     state = TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
                        batch_stats=variables["batch_stats"], opt_state=tx.init(variables["params"]),

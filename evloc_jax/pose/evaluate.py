@@ -235,6 +235,19 @@ def local_map(source, sid) -> np.ndarray:
     return np.asarray(source.reader(sid.sequence).local_map(sid.index, sid.camera), np.float32)
 
 
+@functools.lru_cache(maxsize=None)
+def _visible_depth():
+    import jax
+
+    from evloc_jax.geometry.depth import visible_depth_map
+
+    def depth(points, valid, intr, height, width, kernel, threshold):
+        return visible_depth_map(points, valid, intr, height, width, kernel=kernel,
+                                 threshold=threshold)[0]
+
+    return jax.jit(depth, static_argnums=(3, 4, 5, 6))
+
+
 def refined_and_true_depth(points_true, S_true, S_est, intrinsics, height: int, width: int,
                            data_cfg) -> tuple[np.ndarray, np.ndarray]:
     """Filtered depth maps (H, W) metres of the local map seen from the refined and the true pose.
@@ -247,7 +260,6 @@ def refined_and_true_depth(points_true, S_true, S_est, intrinsics, height: int, 
 
     from evloc_jax.data.samples import points_bucket
     from evloc_jax.geometry.camera import Intrinsics
-    from evloc_jax.geometry.depth import visible_depth_map
 
     n = len(points_true)
     pts = np.zeros((points_bucket(n), 3), np.float64)
@@ -258,8 +270,7 @@ def refined_and_true_depth(points_true, S_true, S_est, intrinsics, height: int, 
     out = []
     for T in (T_ref, np.eye(4)):
         X = (pts @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-        depth, _ = visible_depth_map(jnp.asarray(X), jnp.asarray(valid), intr, int(height), int(width),
-                                     kernel=int(data_cfg.occlusion_kernel),
-                                     threshold=float(data_cfg.occlusion_threshold))
+        depth = _visible_depth()(jnp.asarray(X), jnp.asarray(valid), intr, int(height), int(width),
+                                 int(data_cfg.occlusion_kernel), float(data_cfg.occlusion_threshold))
         out.append(np.asarray(depth))
     return out[0], out[1]

@@ -82,18 +82,17 @@ def load_model(ckpt, cfg=None):
                                         "corr_radius": int(cfg.model.corr_radius)}
         return release.state_dict_to_variables(sd, release.infer_config(sd, **extra), source=str(path))
 
-    import jax
-
     from evloc_jax.config import model_config
-    from evloc_jax.models import EventDepthRAFT, init_variables
+    from evloc_jax.models import EventDepthRAFT
+    from evloc_jax.models.raft import variable_shapes
     from evloc_jax.training.checkpoint import load_weights
 
     root = checkpoint_root(path)
     if cfg is None:
         cfg = checkpoint_config(root)
     model = EventDepthRAFT(model_config(cfg))
-    # shapes only: no compile of an init, the checkpoint supplies the values
-    abstract = jax.eval_shape(lambda key: init_variables(model, key), jax.random.PRNGKey(0))
+    # shapes only: nothing initialised, the checkpoint supplies the values
+    abstract = variable_shapes(model)
     params, batch_stats = load_weights(root, abstract["params"], abstract.get("batch_stats", {}))
     variables = {"params": params}
     if batch_stats:
@@ -102,13 +101,16 @@ def load_model(ckpt, cfg=None):
 
 
 def resolve_config(ckpt, config_path=None, overrides=()):
-    """The experiment config for a checkpoint: ``config_path`` when given, else the one an orbax
-    checkpoint was written with, else (a ``.pth`` without a config file) the defaults."""
+    """The experiment config for a checkpoint: ``config_path`` when given; else the one an orbax
+    checkpoint was written with; else, for a ``.pth``, the TOML beside it with the same stem
+    (``model.pth`` -> ``model.toml``) when there is one, or the defaults."""
     from evloc_jax.config import Config, config_from_dict, config_to_dict, load_config
 
+    path = Path(ckpt)
+    if not config_path and path.is_file() and path.with_suffix(".toml").is_file():
+        config_path = path.with_suffix(".toml")
     if config_path:
         return load_config(config_path, overrides=list(overrides))
-    path = Path(ckpt)
     cfg = checkpoint_config(path) if path.is_dir() else Config()
     if overrides:
         from evloc_jax.config import _apply_override  # noqa: PLC2701 - same parsing as --set

@@ -1,0 +1,88 @@
+"""`evloc demo`: help, the missing-checkpoint error, and the whole path (simulate -> localise ->
+table, CSV, JSON, PNGs) with a tiny randomly initialised network (accuracy is not checked: the
+weights are random; the outputs must be complete and consistent)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from test_evaluate import MODEL, random_checkpoint, write_toml  # tests/ is on sys.path (rootdir)
+
+
+def test_demo_help_and_missing_checkpoint(tmp_path, capsys):
+    from evloc_jax import demo
+    from evloc_jax.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["demo", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "--ckpt" in out and "--out" in out and "--seed" in out
+    assert demo.DEFAULT_CKPT.name == "demo_small.pth" and demo.DEFAULT_CKPT.parent.name == "assets"
+    assert main(["demo", "--ckpt", str(tmp_path / "missing.pth"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "missing.pth does not exist" in err and "--ckpt" in err
+    assert not (tmp_path / "o").exists()  # nothing simulated before the checkpoint is checked
+
+
+def count_frame(window, representation, height, width):
+    """Stand-in for data.samples.event_frame while the events package is not there: normalised
+    per-polarity event counts (SPEC 3's normalisation), written in plain numpy."""
+    frame = np.zeros((height, width, 2), np.float32)
+    np.add.at(frame, (np.asarray(window.y), np.asarray(window.x), np.asarray(window.p, np.int64)), 1.0)
+    return (frame / frame.max() if frame.max() > 0 else frame), len(window.t) == 0
+
+
+def run_demo(tmp_path, capsys):
+    from evloc_jax.cli import main
+    from evloc_jax.config import load_config
+
+    cfg_path = write_toml(tmp_path / "demo_tiny.toml", {
+        "data": {"crop": [48, 64], "batch_size": 2}, "model": MODEL, "eval": {"iters": 2}})
+    cfg = load_config(cfg_path)
+    random_checkpoint(cfg, tmp_path / "run", seed=1)
+    out = tmp_path / "demo_out"
+    args = ["demo", "--ckpt", str(tmp_path / "run"), "--out", str(out), "--width", "64",
+            "--height", "48", "--duration", "1.0", "--overlays", "2", "--seed", "9", "--no-progress"]
+    rc = main(args)
+    text = capsys.readouterr()
+    assert rc == 0, text.err
+    return out, text.out, args
+
+
+def check_outputs(out, text):
+    assert "initial" in text and "refined" in text and "outliers" in text and "seed 9" in text
+    summary = json.loads((out / "summary.json").read_text())
+    # 1 s at 10 Hz = 11 poses, 2 skipped at each end
+    assert summary["samples"] == 7 and summary["evaluated"] + summary["empty_views"] == 7
+    assert summary["initial"]["t_mean_cm"] > 5 and summary["epe_px"] > 0
+    with open(out / "samples.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 7 and {r["sequence"] for r in rows} == {"demo_heldout"}
+    assert all(float(r["init_t_cm"]) > 0 for r in rows)
+    assert (out / "data" / "demo_heldout_data.h5").is_file()
+    assert (out / "data" / "demo_heldout_seed9_perturbations.csv").is_file()
+    import matplotlib.image as mpimg
+
+    pngs = [out / "errors.png", *sorted((out / "overlays").glob("*.png"))]
+    assert len(pngs) == 3
+    for p in pngs:
+        img = mpimg.imread(p)
+        assert img.ndim == 3 and min(img.shape[:2]) > 100
+
+
+def test_demo_end_to_end_with_a_tiny_network(tmp_path, capsys, monkeypatch):
+    """The demo path; the event frames come from the count stand-in unless the events package
+    is installed (then its own representation is used)."""
+    import importlib.util
+
+    from evloc_jax.data import samples
+
+    if importlib.util.find_spec("evloc_jax.events.registry") is None:
+        monkeypatch.setattr(samples, "event_frame", count_frame)
+    out, text, _ = run_demo(tmp_path, capsys)
+    check_outputs(out, text)
