@@ -314,6 +314,22 @@ def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
     assert rc == 0
     b = json.loads((tmp_path / "b.json").read_text())
     np.testing.assert_allclose(np.asarray(b["S_init_to_refined"]), S, atol=1e-4)
+    # events from an npz and from the M3ED file: the same window, the same frame, the same pose
+    win = seq.event_window(4, "left")
+    t_end = int(seq.ts[4])
+    np.savez(tmp_path / "ev.npz", x=win.x, y=win.y, t=win.t, p=win.p, height=H, width=W)
+    rc = main(["localize", "--events", str(tmp_path / "ev.npz"), "--t-end", str(t_end), "--intrinsics", intr,
+               "--map", str(tmp_path / "map_cam.npy"), "--ckpt", str(path), "--iters", "2",
+               "--out", str(tmp_path / "c.json")])
+    assert rc == 0, capsys.readouterr().err
+    h5 = Path(tiny_set["data"]["root"]) / f"{NAME}_data.h5"
+    rc = main(["localize", "--h5", str(h5), "--t-end", str(t_end), "--map", str(tmp_path / "map_cam.npy"),
+               "--ckpt", str(path), "--iters", "2", "--out", str(tmp_path / "d.json")])
+    assert rc == 0, capsys.readouterr().err
+    c, d = (json.loads((tmp_path / f).read_text()) for f in ("c.json", "d.json"))
+    assert c["window"]["events"] == d["window"]["events"] == len(win.t) > 0
+    np.testing.assert_array_equal(c["S_init_to_refined"], d["S_init_to_refined"])
+    np.testing.assert_allclose(d["crop_intrinsics"], calib.intrinsics, rtol=1e-6)  # crop = full image
     # bad input: one clear line, exit 2
     assert main(["localize", "--frame", str(tmp_path / "frame.npy"), "--map", str(tmp_path / "map_cam.npy"),
                  "--ckpt", str(path)]) == 2
