@@ -23,7 +23,7 @@ HELP = "simulate a small held-out sequence and localise it with the shipped chec
 DEFAULT_CKPT = Path(__file__).resolve().parent / "assets" / "demo_small.pth"
 # simulated camera and flight of the demo (SimulationConfig fields); keep in step with the
 # training data of DEFAULT_CKPT
-DEMO_SIMULATION = {"width": 160, "height": 120, "duration": 2.0}
+DEMO_SIMULATION = {"width": 160, "height": 120, "duration": 1.5}
 DEMO_SEQUENCE = "demo_heldout"
 
 
