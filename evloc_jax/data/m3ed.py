@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from evloc_jax.data import h5util
+from evloc_jax.data import h5util, splits
 from evloc_jax.data.pcd import read_pcd
 
 CAMERAS = ("left", "right")
@@ -136,10 +136,7 @@ class M3EDSequence:
         return len(self.ts)
 
     def check_index(self, index: int) -> int:
-        if not 0 <= int(index) < self.num_poses:
-            raise ValueError(f"pose index {index} is out of range for sequence {self.name!r} "
-                             f"({self.num_poses} poses: 0..{self.num_poses - 1})")
-        return int(index)
+        return splits.check_pose_index(index, self.num_poses, self.name)
 
     # -- calibration ------------------------------------------------------------------------
     def calib(self, camera: str) -> CameraCalib:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evloc_jax.data import h5util
+from evloc_jax.data import h5util, splits
 from evloc_jax.data.m3ed import CameraCalib, EventWindow, local_map_cols
 
 # SPEC 13: indoor_flying, left DAVIS (equidistant model), 346 x 260
@@ -182,10 +182,7 @@ class MVSECSequence:
         return len(self.ts)
 
     def check_index(self, index: int) -> int:
-        if not 0 <= int(index) < self.num_poses:
-            raise ValueError(f"pose index {index} is out of range for sequence {self.name!r} "
-                             f"({self.num_poses} poses: 0..{self.num_poses - 1})")
-        return int(index)
+        return splits.check_pose_index(index, self.num_poses, self.name)
 
     def calib(self, camera: str = "left") -> CameraCalib:
         if camera != "left":

@@ -21,6 +21,14 @@ class SampleId(NamedTuple):
     index: int
 
 
+def check_pose_index(index: int, num_poses: int, sequence: str = "") -> int:
+    """``index`` as an int if ``0 <= index < num_poses``, else a ValueError naming the sequence."""
+    if not 0 <= int(index) < num_poses:
+        raise ValueError(f"pose index {index} is out of range for sequence {sequence!r} "
+                         f"({num_poses} poses: 0..{num_poses - 1})")
+    return int(index)
+
+
 def pose_range(num_poses: int, margin: int, sequence: str = "") -> range:
     """Pose indices ``margin .. num_poses - margin - 1``; too short a sequence is a ValueError."""
     if num_poses <= 2 * margin:
