@@ -204,7 +204,7 @@ def test_refined_depth_is_the_true_view_for_a_perfect_estimate(tiny_set):
 
 def random_checkpoint(cfg, directory: Path, seed: int = 0):
     """An orbax checkpoint (training.checkpoint layout) of a tiny randomly initialised network
-    (values drawn in numpy on the shapes from jax.eval_shape: no compiled init)."""
+    (models.init_variables draws on the host: no compiled init)."""
     import jax
     import jax.numpy as jnp
     import optax
@@ -215,11 +215,7 @@ def random_checkpoint(cfg, directory: Path, seed: int = 0):
     from evloc_jax.training.state import TrainState
 
     model = EventDepthRAFT(model_config(cfg))
-    shapes = jax.eval_shape(lambda k: init_variables(model, k), jax.random.PRNGKey(0))
-    rng = np.random.default_rng(seed)
-    variables = jax.tree_util.tree_map_with_path(
-        lambda p, s: (np.ones(s.shape, s.dtype) if "var" in jax.tree_util.keystr(p)
-                      else (0.05 * rng.standard_normal(s.shape)).astype(s.dtype)), shapes)
+    variables = init_variables(model, jax.random.PRNGKey(seed))
     tx = optax.sgd(1e-3)
     state = TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
                        batch_stats=variables["batch_stats"], opt_state=tx.init(variables["params"]),
@@ -318,6 +314,22 @@ def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
     assert rc == 0
     b = json.loads((tmp_path / "b.json").read_text())
     np.testing.assert_allclose(np.asarray(b["S_init_to_refined"]), S, atol=1e-4)
+    # events from an npz and from the M3ED file: the same window, the same frame, the same pose
+    win = seq.event_window(4, "left")
+    t_end = int(seq.ts[4])
+    np.savez(tmp_path / "ev.npz", x=win.x, y=win.y, t=win.t, p=win.p, height=H, width=W)
+    rc = main(["localize", "--events", str(tmp_path / "ev.npz"), "--t-end", str(t_end), "--intrinsics", intr,
+               "--map", str(tmp_path / "map_cam.npy"), "--ckpt", str(path), "--iters", "2",
+               "--out", str(tmp_path / "c.json")])
+    assert rc == 0, capsys.readouterr().err
+    h5 = Path(tiny_set["data"]["root"]) / f"{NAME}_data.h5"
+    rc = main(["localize", "--h5", str(h5), "--t-end", str(t_end), "--map", str(tmp_path / "map_cam.npy"),
+               "--ckpt", str(path), "--iters", "2", "--out", str(tmp_path / "d.json")])
+    assert rc == 0, capsys.readouterr().err
+    c, d = (json.loads((tmp_path / f).read_text()) for f in ("c.json", "d.json"))
+    assert c["window"]["events"] == d["window"]["events"] == len(win.t) > 0
+    np.testing.assert_array_equal(c["S_init_to_refined"], d["S_init_to_refined"])
+    np.testing.assert_allclose(d["crop_intrinsics"], calib.intrinsics, rtol=1e-6)  # crop = full image
     # bad input: one clear line, exit 2
     assert main(["localize", "--frame", str(tmp_path / "frame.npy"), "--map", str(tmp_path / "map_cam.npy"),
                  "--ckpt", str(path)]) == 2
