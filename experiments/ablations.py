@@ -1,0 +1,125 @@
+"""Ablations at the synthetic small scale, one table (docs/results.md).
+
+    python experiments/ablations.py --data /work/synthdata/seq [--rows tsts,ts,...] [--steps 148]
+
+Rows (every row: configs/synthetic_small.toml, the same reduced budget, seed 0):
+  tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels: scenes synth_train_0/1
+  bias_off              TSTS on synth_biased_0/1 (the same scenes and events, labels offset by up
+                        to 1 deg / 5 cm per pose: the simulator's ground-truth offset knob), no OAM
+  bias_oam_stop         the same with the OAM, train.oam_gradient = "stop" (release)
+  bias_oam_through      the same with the OAM, train.oam_gradient = "through"
+Budget: ``--steps`` training steps (default 148 = one epoch of 2 scenes x 2 cameras at batch 2,
+one-cycle over 1 epoch, so the lr ends at about 45 % of its peak), no validation; then the
+evaluation of experiments/synthetic_benchmark.py on both held-out scenes (exact labels).
+Each row is trained with ``evloc train`` into ``--runs/<row>``; a finished row's result is kept in
+``<runs>/<row>/result.json`` and not redone. The table is printed and written to
+``<runs>/table.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+CLEAN = "['synth_train_0', 'synth_train_1']"
+BIASED = "['synth_biased_0', 'synth_biased_1']"
+ROWS = {
+    "tsts": ("TSTS", [f"data.train_sequences={CLEAN}"]),
+    "ts": ("TS", [f"data.train_sequences={CLEAN}", "data.representation='ts'"]),
+    "voxel": ("voxel grid (10 bins)", [f"data.train_sequences={CLEAN}",
+                                       "data.representation='voxel'", "model.event_channels=10"]),
+    "bias_off": ("biased labels, OAM off", [f"data.train_sequences={BIASED}"]),
+    "bias_oam_stop": ("biased labels, OAM, gradient stop",
+                      [f"data.train_sequences={BIASED}", "model.oam=true",
+                       "train.oam_gradient='stop'"]),
+    "bias_oam_through": ("biased labels, OAM, gradient through",
+                         [f"data.train_sequences={BIASED}", "model.oam=true",
+                          "train.oam_gradient='through'"]),
+}
+BUDGET = ["train.epochs=1", "train.val_every=1000", "train.keep=1", "train.log_every=10"]
+
+
+def run_row(name: str, data: str, runs: Path, steps: int) -> dict:
+    from synthetic_benchmark import CONFIG, TEST_SEQUENCES, evaluate_sequences, train
+
+    from evloc_jax.config import load_config
+    from evloc_jax.pose.weights import load_model
+
+    workdir = runs / name
+    done = workdir / "result.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    label, overrides = ROWS[name]
+    overrides = BUDGET + overrides
+    extra = [a for o in overrides for a in ("--set", o)] + ["--max-steps", str(steps)]
+    if "model.oam=true" in overrides:
+        extra += ["--points-size", "65536"]
+    t0 = time.time()
+    if not (workdir / "checkpoints" / "latest").is_dir():
+        train(CONFIG, data, str(workdir), extra)
+    train_s = time.time() - t0
+    cfg = load_config(CONFIG, [f"data.root='{data}'", *overrides])
+    model, variables = load_model(workdir, cfg)
+    t1 = time.time()
+    _, records, summary = evaluate_sequences(cfg, model, variables, TEST_SEQUENCES, None)
+    metrics = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+    last = [m for m in metrics if m["split"] == "train"][-1]
+    result = {"row": name, "label": label, "overrides": overrides, "steps": steps,
+              "train_s": train_s, "eval_s": time.time() - t1, "train_epe_last": last["epe"],
+              "summary": summary}
+    done.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def table(results) -> str:
+    lines = ["| row | steps | train s | init t / r (median) | refined t mean / median [cm] | "
+             "refined r mean / median [deg] | ratio t / r | outliers | EPE px |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        s = r["summary"]
+        i, f = s["initial"], s["refined"]
+        lines.append(
+            f"| {r['label']} | {r['steps']} | {r['train_s']:.0f} | {i['t_median_cm']:.1f} / "
+            f"{i['r_median_deg']:.2f} | {f['t_mean_cm']:.1f} / {f['t_median_cm']:.1f} | "
+            f"{f['r_mean_deg']:.2f} / {f['r_median_deg']:.2f} | "
+            f"{f['t_median_cm'] / i['t_median_cm']:.2f} / {f['r_median_deg'] / i['r_median_deg']:.2f}"
+            f" | {s['outliers']}/{s['evaluated']} | {s['epe_px']:.2f} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="/work/synthdata/seq")
+    p.add_argument("--runs", default="runs/ablations")
+    p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated, of {list(ROWS)}")
+    p.add_argument("--steps", type=int, default=148, help="training steps per row")
+    a = p.parse_args()
+    names = [r.strip() for r in a.rows.split(",") if r.strip()]
+    for n in names:
+        if n not in ROWS:
+            raise SystemExit(f"unknown row {n!r}; choose from {list(ROWS)}")
+    from synthetic_data import GROUPS, simulate
+
+    simulate(a.data, GROUPS["train"][:2] + GROUPS["test"] + GROUPS["biased"])
+    runs = Path(a.runs)
+    results = []
+    for n in names:
+        results.append(run_row(n, a.data, runs, a.steps))
+        print(table(results[-1:]).splitlines()[-1], flush=True)
+    text = table(results)
+    print(text)
+    runs.mkdir(parents=True, exist_ok=True)
+    (runs / "table.md").write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

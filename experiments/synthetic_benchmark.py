@@ -1,0 +1,129 @@
+"""Proof on synthetic data: train on simulated scenes, localise on held-out ones (docs/results.md).
+
+    python experiments/synthetic_benchmark.py --data /work/synthdata/seq            # everything
+    python experiments/synthetic_benchmark.py --data DIR --ckpt evloc_jax/assets/synthetic_small.pth
+
+1. simulates the sequences of ``experiments/synthetic_data.py`` that are missing (training scenes
+   seeds 0..5, held-out test scenes seeds 100, 101);
+2. trains with the project's command, ``evloc train --config configs/synthetic_small.toml --set
+   data.root=DIR`` (skipped when ``--ckpt`` is given or the run folder already has checkpoints);
+3. evaluates (SPEC 10, 11) on each held-out sequence, left camera, with the fixed perturbation CSV
+   ``experiments/perturbations/<seq>_left.csv`` (+-5 deg, +-0.5 m, |z| <= 0.1 m, perturbation
+   seed 0, generated once), and prints the SPEC 11 table per sequence and over both, the
+   refined / initial ratios of the medians, and whether the proof holds: both median ratios
+   <= 0.5 and fewer than 5 % outliers (PnP failures, SPEC 10).
+Results (tables, summary.json, per-sample CSVs, plots) go to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+TEST_SEQUENCES = ("synth_test_0", "synth_test_1")
+CONFIG = ROOT / "configs" / "synthetic_small.toml"
+
+
+def perturbation_csv(sequence: str) -> Path:
+    return ROOT / "experiments" / "perturbations" / f"{sequence}_left.csv"
+
+
+def train(config: Path, data: str, workdir: str, extra=()) -> None:
+    cmd = [sys.executable, "-m", "evloc_jax", "train", "--config", str(config),
+           "--set", f"data.root='{data}'", "--workdir", workdir, "--no-progress", *extra]
+    print("$", " ".join(cmd), flush=True)
+    t0 = time.time()
+    subprocess.run(cmd, check=True, cwd=ROOT)
+    print(f"training took {time.time() - t0:.0f} s", flush=True)
+
+
+def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overlays: int = 2):
+    """{sequence: EvalResult} and the EvalResult-like summary over all of them."""
+    import dataclasses
+
+    import numpy as np
+
+    from evloc_jax.pose import report
+    from evloc_jax.pose.evaluate import evaluate, model_predictor
+
+    predict = model_predictor(model, variables, cfg.eval.iters)
+    results = {}
+    for seq in sequences:
+        data = dataclasses.replace(cfg.data, test_sequence=seq,
+                                   test_perturbations=str(perturbation_csv(seq)))
+        c = dataclasses.replace(cfg, data=data)
+        results[seq] = evaluate(c, predict, out_dir=None if out is None else out / seq,
+                                overlays=overlays, progress=False, title=f"{seq} (left)")
+    records = {k: np.concatenate([r.records[k] for r in results.values()])
+               for k in next(iter(results.values())).records}
+    summary = report.summarize(records, metric=cfg.eval.metric)
+    return results, records, summary
+
+
+def proof_lines(summary: dict) -> tuple[list[str], bool]:
+    init, ref = summary["initial"], summary["refined"]
+    rt = ref["t_median_cm"] / init["t_median_cm"]
+    rr = ref["r_median_deg"] / init["r_median_deg"]
+    out_frac = summary["outliers"] / max(summary["evaluated"], 1)
+    ok = rt <= 0.5 and rr <= 0.5 and out_frac < 0.05
+    lines = [f"median ratio refined/initial: translation {rt:.3f}, rotation {rr:.3f} (need <= 0.5)",
+             f"outliers {summary['outliers']} of {summary['evaluated']} = {100 * out_frac:.1f} % "
+             f"(need < 5 %)",
+             f"proof: {'PASS' if ok else 'FAIL'}"]
+    return lines, ok
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="/work/synthdata/seq", help="folder of the simulated sequences")
+    p.add_argument("--config", default=str(CONFIG))
+    p.add_argument("--workdir", default="runs/synthetic_small", help="training run folder")
+    p.add_argument("--ckpt", help="evaluate these weights (.pth or run folder) instead of training")
+    p.add_argument("--out", default="runs/synthetic_small/benchmark", help="results folder")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   help="config override for the evaluation, e.g. eval.iters=24")
+    a = p.parse_args()
+
+    from synthetic_data import GROUPS, simulate
+
+    simulate(a.data, GROUPS["train"] + GROUPS["test"])
+    ckpt = a.ckpt
+    if ckpt is None:
+        if not (Path(a.workdir) / "checkpoints" / "latest").is_dir():
+            train(Path(a.config), a.data, a.workdir)
+        ckpt = a.workdir
+
+    from evloc_jax.config import load_config
+    from evloc_jax.pose import report
+    from evloc_jax.pose.weights import load_model
+
+    cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
+    model, variables = load_model(ckpt, cfg)
+    out = Path(a.out)
+    t0 = time.time()
+    results, records, summary = evaluate_sequences(cfg, model, variables, TEST_SEQUENCES, out)
+    seconds = time.time() - t0
+    parts = [r.table for r in results.values()]
+    parts.append(report.format_table(summary, title=f"held-out scenes {', '.join(TEST_SEQUENCES)}"
+                                                    f" together (weights {ckpt})"))
+    lines, ok = proof_lines(summary)
+    text = "\n\n".join(parts) + "\n" + "\n".join(lines) + \
+        f"\nevaluation: {summary['evaluated']} samples, {cfg.eval.iters} iterations, {seconds:.0f} s"
+    print(text)
+    out.mkdir(parents=True, exist_ok=True)
+    report.write_json(out / "summary.json", {"all": summary, "proof": ok, "weights": str(ckpt),
+                                             **{s: r.summary for s, r in results.items()}})
+    (out / "table.txt").write_text(text + "\n")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,67 @@
+"""The simulated sequences of the synthetic benchmark and the ablations (docs/results.md).
+
+    python experiments/synthetic_data.py --out /work/synthdata/seq [--only train,test,biased]
+
+Every sequence is written once (an existing one is kept). Scenes come from the simulator's seed:
+training seeds 0..5, held-out test seeds 100, 101 (different rooms, objects, textures and
+flights), and the biased-label training sequences reuse seeds 0, 1 with a random label offset per
+pose (up to 1 deg / 5 cm: the simulator's ground-truth offset knob), so their events are those of
+train_0/1 and only the labels differ.
+
+Sensor 160 x 128 px (focal 128 px), 20 poses/s (windows of 100 ms overlap by half), flight speed
+0.5 m/s; renders are spaced at least 1 ms apart (crossings in between are interpolated linearly
+by the simulator), which is about 10x cheaper than the default 0.1 ms floor on textured scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+SENSOR = dict(width=160, height=128, supersample=1, pose_rate_hz=20.0, speed=0.5,
+              min_render_dt_us=1000, max_log_step=3.0, grayscale=False)
+BIAS = dict(gt_offset_deg=1.0, gt_offset_m=0.05)
+
+# name -> (seed, duration s, right camera, extra SimulationConfig fields)
+SEQUENCES = {
+    **{f"synth_train_{k}": (k, 4.0, True, {}) for k in range(6)},
+    **{f"synth_test_{k}": (100 + k, 3.0, False, {}) for k in range(2)},
+    **{f"synth_biased_{k}": (k, 4.0, True, BIAS) for k in range(2)},
+}
+GROUPS = {"train": [f"synth_train_{k}" for k in range(6)],
+          "test": [f"synth_test_{k}" for k in range(2)],
+          "biased": [f"synth_biased_{k}" for k in range(2)]}
+
+
+def simulate(out: str, names) -> None:
+    """Write the named sequences into ``out`` (kept when all three files exist)."""
+    from pathlib import Path
+
+    from evloc_jax.data.synthetic.config import SimulationConfig
+    from evloc_jax.data.synthetic.simulate import simulate_sequence
+
+    for name in names:
+        seed, duration, right, extra = SEQUENCES[name]
+        files = [Path(out) / f"{name}{s}" for s in ("_data.h5", "_pose_gt.h5", "_global.pcd")]
+        if all(f.exists() for f in files):
+            print(f"{name}: kept")
+            continue
+        cfg = SimulationConfig(**SENSOR, duration=duration, right_camera=right, **extra)
+        t0, report = time.time(), {}
+        simulate_sequence(out, name, cfg, seed, report=report)
+        events = ", ".join(f"{c} {r['events']} events" for c, r in report.items())
+        print(f"{name}: seed {seed}, {duration} s, {events}, {time.time() - t0:.0f} s", flush=True)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="/work/synthdata/seq", help="folder of the sequences")
+    p.add_argument("--only", default="test,train,biased", help="groups: train, test, biased")
+    a = p.parse_args()
+    names = [n for g in a.only.split(",") for n in GROUPS[g.strip()]]
+    simulate(a.out, names)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
