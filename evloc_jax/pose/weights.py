@@ -65,8 +65,8 @@ def load_model(ckpt, cfg=None):
     Args:
         ckpt: path of a ``.pth`` file or of a checkpoint folder.
         cfg: an ``evloc_jax.config.Config``; for orbax it fixes the network (default: the
-            checkpoint's own config); for a ``.pth`` with the OAM its ``data.crop`` is the image
-            size. A checkpoint that does not fit the configured network raises ValueError.
+            checkpoint's own config); for a ``.pth`` its ``model.corr_radius`` and (OAM)
+            ``data.crop`` complete what the file's shapes say. A checkpoint that does not fit the configured network raises ValueError.
     Returns:
         model: ``EventDepthRAFT``; variables: ``{"params", "batch_stats"}`` (numpy / jax arrays).
     """
@@ -76,23 +76,47 @@ def load_model(ckpt, cfg=None):
     if path.is_file():
         from evloc_jax.models import release
 
-        image_size = tuple(cfg.data.crop) if cfg is not None else None
-        return release.load(path, image_size=image_size)
-
-    import jax
+        # the state_dict fixes every size but the lookup radius (and the OAM's input size)
+        sd = release.read_state_dict(path)
+        extra = {} if cfg is None else {"image_size": tuple(cfg.data.crop),
+                                        "corr_radius": int(cfg.model.corr_radius)}
+        return release.state_dict_to_variables(sd, release.infer_config(sd, **extra), source=str(path))
 
     from evloc_jax.config import model_config
-    from evloc_jax.models import EventDepthRAFT, init_variables
+    from evloc_jax.models import EventDepthRAFT
+    from evloc_jax.models.raft import variable_shapes
     from evloc_jax.training.checkpoint import load_weights
 
     root = checkpoint_root(path)
     if cfg is None:
         cfg = checkpoint_config(root)
     model = EventDepthRAFT(model_config(cfg))
-    # shapes only: no compile of an init, the checkpoint supplies the values
-    abstract = jax.eval_shape(lambda key: init_variables(model, key), jax.random.PRNGKey(0))
+    # shapes only: nothing initialised, the checkpoint supplies the values
+    abstract = variable_shapes(model)
     params, batch_stats = load_weights(root, abstract["params"], abstract.get("batch_stats", {}))
     variables = {"params": params}
     if batch_stats:
         variables["batch_stats"] = batch_stats
     return model, variables
+
+
+def resolve_config(ckpt, config_path=None, overrides=()):
+    """The experiment config for a checkpoint: ``config_path`` when given; else the one an orbax
+    checkpoint was written with; else, for a ``.pth``, the TOML beside it with the same stem
+    (``model.pth`` -> ``model.toml``) when there is one, or the defaults."""
+    from evloc_jax.config import Config, config_from_dict, config_to_dict, load_config
+
+    path = Path(ckpt)
+    if not config_path and path.is_file() and path.with_suffix(".toml").is_file():
+        config_path = path.with_suffix(".toml")
+    if config_path:
+        return load_config(config_path, overrides=list(overrides))
+    cfg = checkpoint_config(path) if path.is_dir() else Config()
+    if overrides:
+        from evloc_jax.config import _apply_override  # noqa: PLC2701 - same parsing as --set
+
+        raw = config_to_dict(cfg)
+        for o in overrides:
+            _apply_override(raw, o)
+        cfg = config_from_dict(raw, f"{ckpt} (with overrides {list(overrides)})")
+    return cfg

@@ -1,9 +1,10 @@
 """Jitted ray caster: log intensity and depth images of a ``Scene`` from a pinhole camera.
 
 Pixel convention (OpenCV): the centre of pixel column ``i`` is at ``u = i``, so pixel ``i``
-integrates ``u`` in ``[i - 0.5, i + 0.5)``. Each pixel averages ``ss x ss`` sub-samples of linear
-intensity (supersampling, so edges are not jagged), optionally blurred by a Gaussian lens PSF
-(``psf_sigma`` px), before the log is taken: ``L = log(I + eps)``.
+integrates ``u`` in ``[i - 0.5, i + 0.5)``. The ``ss x ss`` sub-samples of linear intensity of
+each pixel (supersampling, so edges are not jagged) are blurred by a Gaussian lens PSF
+(``psf_sigma`` px, applied at sub-sample resolution) and averaged, then the log is taken:
+``L = log(I + eps)``.
 
 Shading: ``I = albedo * (ambient + (1 - ambient) * max(0, n . l))`` with a fixed light direction,
 so faces of different orientation differ in brightness (edges at box corners too).
@@ -175,10 +176,12 @@ def _blur(img, sigma):
 
 @partial(jax.jit, static_argnames=("height", "width", "ss", "psf_sigma"))
 def _finish(intensity, *, height, width, ss, psf_sigma):
-    """Box-filter the ss x ss sub-samples, blur by the PSF, take the log: (H, W) float32."""
-    intensity = intensity.reshape(height, ss, width, ss).mean(axis=(1, 3))
+    """Blur the sub-samples by the PSF (at sub-sample resolution, so one sub-sample flipping as an
+    edge crosses it moves a pixel only a little), box-filter ss x ss, take the log: (H, W)."""
+    intensity = intensity.reshape(height * ss, width * ss)
     if psf_sigma > 0:
-        intensity = _blur(intensity, psf_sigma)
+        intensity = _blur(intensity, psf_sigma * ss)
+    intensity = intensity.reshape(height, ss, width, ss).mean(axis=(1, 3))
     return jnp.log(intensity + LOG_EPS)
 
 
