@@ -1,15 +1,18 @@
 """Proof on synthetic data: train on simulated scenes, localise on held-out ones (docs/results.md).
 
     python experiments/synthetic_benchmark.py --data /work/synthdata/seq            # everything
-    python experiments/synthetic_benchmark.py --data DIR --ckpt evloc_jax/assets/synthetic_small.pth
+    python experiments/synthetic_benchmark.py --data DIR --ckpt evloc_jax/assets/demo_small.pth
 
 1. simulates the sequences of ``experiments/synthetic_data.py`` that are missing (training scenes
    seeds 0..5, held-out test scenes seeds 100, 101);
 2. trains with the project's command, ``evloc train --config configs/synthetic_small.toml --set
-   data.root=DIR`` (skipped when ``--ckpt`` is given or the run folder already has checkpoints);
+   data.root=DIR`` (skipped when ``--ckpt`` is given or the run folder already has checkpoints),
+   and exports the weights as a float16 release-layout ``.pth`` (``--export``, default
+   ``evloc_jax/assets/demo_small.pth``, with the config
+   copied beside it as ``demo_small.toml``; through ``models.release``), which is what is evaluated;
 3. evaluates (SPEC 10, 11) on each held-out sequence, left camera, with the fixed perturbation CSV
    ``experiments/perturbations/<seq>_left.csv`` (+-5 deg, +-0.5 m, |z| <= 0.1 m, perturbation
-   seed 0, generated once), and prints the SPEC 11 table per sequence and over both, the
+   seeds 0 and 1, generated once), and prints the SPEC 11 table per sequence and over both, the
    refined / initial ratios of the medians, and whether the proof holds: both median ratios
    <= 0.5 and fewer than 5 % outliers (PnP failures, SPEC 10).
 Results (tables, summary.json, per-sample CSVs, plots) go to ``--out``.
@@ -43,6 +46,28 @@ def train(config: Path, data: str, workdir: str, extra=()) -> None:
     t0 = time.time()
     subprocess.run(cmd, check=True, cwd=ROOT)
     print(f"training took {time.time() - t0:.0f} s", flush=True)
+
+
+def export_half(run: str, cfg, path: Path, config: Path) -> Path:
+    """The run's weights (best, else latest) as a float16 release-layout .pth at ``path``, and
+    the experiment TOML ``config`` copied beside it (``<stem>.toml``: the demo and ``evloc
+    evaluate`` read the network and data settings of a .pth from there)."""
+    import shutil
+
+    import numpy as np
+
+    from evloc_jax.config import model_config
+    from evloc_jax.models import release
+    from evloc_jax.pose.weights import load_model
+
+    _, variables = load_model(run, cfg)
+    sd = release.variables_to_state_dict(variables, model_config(cfg))
+    sd = {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in sd.items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    release.write_state_dict(path, sd)
+    shutil.copyfile(config, path.with_suffix(".toml"))
+    print(f"exported {run} -> {path} ({path.stat().st_size / 1e6:.1f} MB)", flush=True)
+    return path
 
 
 def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overlays: int = 2):
@@ -87,6 +112,8 @@ def main() -> int:
     p.add_argument("--config", default=str(CONFIG))
     p.add_argument("--workdir", default="runs/synthetic_small", help="training run folder")
     p.add_argument("--ckpt", help="evaluate these weights (.pth or run folder) instead of training")
+    p.add_argument("--export", default=str(ROOT / "evloc_jax" / "assets" / "demo_small.pth"),
+                   help="where the trained weights are exported (float16 .pth) and evaluated from")
     p.add_argument("--out", default="runs/synthetic_small/benchmark", help="results folder")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    help="config override for the evaluation, e.g. eval.iters=24")
@@ -95,17 +122,16 @@ def main() -> int:
     from synthetic_data import GROUPS, simulate
 
     simulate(a.data, GROUPS["train"] + GROUPS["test"])
-    ckpt = a.ckpt
-    if ckpt is None:
-        if not (Path(a.workdir) / "checkpoints" / "latest").is_dir():
-            train(Path(a.config), a.data, a.workdir)
-        ckpt = a.workdir
-
     from evloc_jax.config import load_config
     from evloc_jax.pose import report
     from evloc_jax.pose.weights import load_model
 
     cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
+    ckpt = a.ckpt
+    if ckpt is None:
+        if not (Path(a.workdir) / "checkpoints" / "latest").is_dir():
+            train(Path(a.config), a.data, a.workdir)
+        ckpt = str(export_half(a.workdir, cfg, Path(a.export), Path(a.config)))
     model, variables = load_model(ckpt, cfg)
     out = Path(a.out)
     t0 = time.time()
