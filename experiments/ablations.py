@@ -1,6 +1,6 @@
 """Ablations at the synthetic small scale, one table (docs/results.md).
 
-    python experiments/ablations.py --data /work/synthdata/seq [--rows tsts,ts,...] [--steps 148]
+    python experiments/ablations.py --data /work/synthdata/seq [--rows tsts,ts,...] [--steps 100]
 
 Rows (every row: configs/synthetic_small.toml, the same reduced budget, seed 0):
   tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels: scenes synth_train_0/1
@@ -8,8 +8,9 @@ Rows (every row: configs/synthetic_small.toml, the same reduced budget, seed 0):
                         to 1 deg / 5 cm per pose: the simulator's ground-truth offset knob), no OAM
   bias_oam_stop         the same with the OAM, train.oam_gradient = "stop" (release)
   bias_oam_through      the same with the OAM, train.oam_gradient = "through"
-Budget: ``--steps`` training steps (default 148 = one epoch of 2 scenes x 2 cameras at batch 2,
-one-cycle over 1 epoch, so the lr ends at about 45 % of its peak), no validation; then the
+Budget: ``--steps`` training steps (default 100 at batch 2; one epoch of 2 scenes x 2 cameras is
+148 steps and the one-cycle schedule spans 1 epoch + 100 steps, so the lr ends at about 66 % of
+its peak), no validation; then the
 evaluation of experiments/synthetic_benchmark.py on both held-out scenes (exact labels).
 Each row is trained with ``evloc train`` into ``--runs/<row>``; a finished row's result is kept in
 ``<runs>/<row>/result.json`` and not redone. The table is printed and written to
@@ -100,7 +101,7 @@ def main() -> int:
     p.add_argument("--data", default="/work/synthdata/seq")
     p.add_argument("--runs", default="runs/ablations")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated, of {list(ROWS)}")
-    p.add_argument("--steps", type=int, default=148, help="training steps per row")
+    p.add_argument("--steps", type=int, default=100, help="training steps per row")
     a = p.parse_args()
     names = [r.strip() for r in a.rows.split(",") if r.strip()]
     for n in names:

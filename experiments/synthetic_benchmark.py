@@ -70,7 +70,8 @@ def export_half(run: str, cfg, path: Path, config: Path) -> Path:
     return path
 
 
-def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overlays: int = 2):
+def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overlays: int = 2,
+                       limit: int | None = None):
     """{sequence: EvalResult} and the EvalResult-like summary over all of them."""
     import dataclasses
 
@@ -86,7 +87,8 @@ def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overl
                                    test_perturbations=str(perturbation_csv(seq)))
         c = dataclasses.replace(cfg, data=data)
         results[seq] = evaluate(c, predict, out_dir=None if out is None else out / seq,
-                                overlays=overlays, progress=False, title=f"{seq} (left)")
+                                overlays=overlays, progress=False, title=f"{seq} (left)",
+                                limit=limit)
     records = {k: np.concatenate([r.records[k] for r in results.values()])
                for k in next(iter(results.values())).records}
     summary = report.summarize(records, metric=cfg.eval.metric)
@@ -115,6 +117,7 @@ def main() -> int:
     p.add_argument("--export", default=str(ROOT / "evloc_jax" / "assets" / "demo_small.pth"),
                    help="where the trained weights are exported (float16 .pth) and evaluated from")
     p.add_argument("--out", default="runs/synthetic_small/benchmark", help="results folder")
+    p.add_argument("--limit", type=int, help="only the first N samples of each sequence (smoke test)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    help="config override for the evaluation, e.g. eval.iters=24")
     a = p.parse_args()
@@ -135,7 +138,8 @@ def main() -> int:
     model, variables = load_model(ckpt, cfg)
     out = Path(a.out)
     t0 = time.time()
-    results, records, summary = evaluate_sequences(cfg, model, variables, TEST_SEQUENCES, out)
+    results, records, summary = evaluate_sequences(cfg, model, variables, TEST_SEQUENCES, out,
+                                                        limit=a.limit)
     seconds = time.time() - t0
     parts = [r.table for r in results.values()]
     parts.append(report.format_table(summary, title=f"held-out scenes {', '.join(TEST_SEQUENCES)}"
