@@ -190,3 +190,39 @@ def test_offset_head_matches_numpy_composition():
     tr = 0.1 * np.tanh(lin(lrelu(lin(x, "fc1_trasl")), "fc2_trasl"))
     rot = np.pi / 180 * np.tanh(lin(lrelu(lin(x, "fc1_rot")), "fc2_rot"))
     np.testing.assert_allclose(out, np.concatenate([tr, rot], -1), rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("kernel,padding", [((3, 3), (1, 1)), ((1, 5), (0, 2)), ((5, 1), (2, 0)),
+                                            ((7, 7), (3, 3)), ((1, 1), (0, 0)), ((3, 3), (0, 0))])
+def test_conv2d_same_gradients_equal_autodiff_of_lax_conv(kernel, padding):
+    """The hand-written backward of the stride-1 convolution (fast inside scans on CPU) gives
+    the gradients that autodiff of lax.conv_general_dilated gives, inside a scan as well."""
+    from jax import lax
+
+    from evloc_jax.models.layers import conv2d_same
+
+    kx, kw, kg = jax.random.split(jax.random.PRNGKey(7), 3)
+    x = jax.random.normal(kx, (2, 9, 11, 5))
+    w = jax.random.normal(kw, (*kernel, 5, 4))
+    ph, pw = padding
+
+    def ref(x, w):
+        return lax.conv_general_dilated(x, w, (1, 1), ((ph, ph), (pw, pw)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    out_shape = ref(x, w).shape
+    g = jax.random.normal(kg, out_shape)
+
+    def scanned(conv):
+        def loss(x, w):
+            def body(c, _):
+                return c, jnp.sum(conv(x + c, w) * g)
+            return jax.lax.scan(body, 0.0, None, length=2)[1].sum()
+        return loss
+
+    np.testing.assert_allclose(conv2d_same(x, w, padding), ref(x, w), rtol=1e-5, atol=1e-5)
+    want = jax.grad(scanned(ref), argnums=(0, 1))(x, w)
+    got = jax.grad(scanned(lambda a, b: conv2d_same(a, b, padding)), argnums=(0, 1))(x, w)
+    for a, b in zip(got, want):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.abs(b).max()))

@@ -17,6 +17,7 @@ weights, which RAFT's encoders use (bias keeps the default).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -46,6 +47,50 @@ def _pair(v: int | Sequence[int]) -> tuple[int, int]:
     return (int(v), int(v)) if isinstance(v, int) else (int(v[0]), int(v[1]))
 
 
+def _conv(x: jax.Array, kernel: jax.Array, stride: int, padding: tuple[int, int]) -> jax.Array:
+    ph, pw = padding
+    return lax.conv_general_dilated(x, kernel, window_strides=(stride, stride),
+                                    padding=((ph, ph), (pw, pw)),
+                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def conv2d_same(x: jax.Array, kernel: jax.Array, padding: tuple[int, int]) -> jax.Array:
+    """Stride-1 convolution x (B, H, W, Cin), kernel (kh, kw, Cin, Cout) -> (B, H', W', Cout).
+
+    The same values as ``lax.conv_general_dilated``; only the backward pass differs. Inside a
+    ``lax.scan`` (RAFT's iterations) XLA's CPU backend runs the weight-gradient and input-gradient
+    convolutions that autodiff emits ~20-70x slower than outside a loop (measured at 12 x 16 x 256
+    -> 192: 47 ms against 2 ms per call), which made a training step ~20x its forward pass. Here
+    the input gradient is a plain forward convolution with the flipped kernel and the kernel
+    gradient is one matrix product per kernel tap, both of which stay fast inside loops.
+    """
+    return _conv(x, kernel, 1, padding)
+
+
+def _conv2d_same_fwd(x, kernel, padding):
+    return _conv(x, kernel, 1, padding), (x, kernel)
+
+
+def _conv2d_same_bwd(padding, res, g):
+    x, kernel = res
+    kh, kw, _, _ = kernel.shape
+    ph, pw = padding
+    ho, wo = g.shape[1], g.shape[2]
+    # dL/dx: correlate g with the spatially flipped kernel, in/out swapped (stride 1).
+    flipped = jnp.swapaxes(kernel[::-1, ::-1], 2, 3)
+    dx = _conv(g, flipped, 1, (kh - 1 - ph, kw - 1 - pw))
+    # dL/dW[i, j] = sum over (b, y, x) of x_pad[b, y + i, x + j, :] (outer) g[b, y, x, :].
+    xp = jnp.pad(x, ((0, 0), (ph, ph), (pw, pw), (0, 0)))
+    taps = [jnp.einsum("bhwc,bhwo->co", xp[:, i:i + ho, j:j + wo], g)
+            for i in range(kh) for j in range(kw)]
+    dw = jnp.stack(taps).reshape(kernel.shape)
+    return dx.astype(x.dtype), dw.astype(kernel.dtype)
+
+
+conv2d_same.defvjp(_conv2d_same_fwd, _conv2d_same_bwd)
+
+
 class Conv2d(nn.Module):
     """2-D convolution, NHWC in and out. x (B, H, W, Cin) -> (B, H', W', features)."""
 
@@ -70,13 +115,10 @@ class Conv2d(nn.Module):
             raise ValueError(f"Conv2d init must be 'torch' or 'kaiming_out', got {self.weight_init!r}")
         kernel = self.param("kernel", kinit, (kh, kw, cin, self.features))
         bias = self.param("bias", _uniform(bound), (self.features,))
-        y = lax.conv_general_dilated(
-            x,
-            kernel,
-            window_strides=(self.stride, self.stride),
-            padding=((ph, ph), (pw, pw)),
-            dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        )
+        if self.stride == 1:
+            y = conv2d_same(x, kernel, (ph, pw))
+        else:
+            y = _conv(x, kernel, self.stride, (ph, pw))
         return y + bias
 
 

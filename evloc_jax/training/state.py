@@ -67,8 +67,17 @@ def _jitted_init(model, depth_shape: tuple, events_shape: tuple):
 
 
 def init_variables(model, rng, shapes: dict) -> dict:
-    """Initialise the model's variables from zeros of ``shapes`` (one RAFT iteration suffices:
-    the parameters do not depend on the iteration count). Compiled once per (model, shapes)."""
+    """Initialise the model's variables for inputs of ``shapes``.
+
+    An ``EventDepthRAFT`` is drawn on the host (``evloc_jax.models.init_variables``: seconds,
+    where jit-compiling its ~190 initialisers takes minutes on a small CPU); any other module
+    with the same call contract runs its ``init`` from zeros of ``shapes`` (one RAFT iteration
+    suffices: the parameters do not depend on the iteration count), compiled once per shapes."""
+    from evloc_jax.models import EventDepthRAFT
+    from evloc_jax.models import init_variables as draw_raft_variables
+
+    if isinstance(model, EventDepthRAFT):
+        return dict(draw_raft_variables(model, rng))
     init = _jitted_init(model, tuple(shapes["depth"]), tuple(shapes["events"]))
     return dict(init(rng))
 
