@@ -1,17 +1,18 @@
 """Ablations at the synthetic small scale, one table (docs/results.md).
 
-    python experiments/ablations.py --data /work/synthdata/seq [--rows tsts,ts,...] [--steps 100]
+    python experiments/ablations.py --data /work/synthdata/seq [--cache DIR] [--rows tsts,ts,...]
 
-Rows (every row: configs/synthetic_small.toml, the same reduced budget, seed 0):
-  tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels: scenes synth_train_0/1
-  bias_off              TSTS on synth_biased_0/1 (the same scenes and events, labels offset by up
-                        to 1 deg / 5 cm per pose: the simulator's ground-truth offset knob), no OAM
+Rows (every row: configs/synthetic_small.toml with a reduced budget, seed 0):
+  tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels: the six training scenes
+                        synth_train_0..5, 2 epochs (450 steps of batch 4)
+  bias_off              TS on synth_biased_0/1 (the scenes and events of synth_train_0/1, labels
+                        offset by up to 1 deg / 5 cm per pose: the simulator's ground-truth offset
+                        knob), no OAM, 6 epochs (444 steps)
   bias_oam_stop         the same with the OAM, train.oam_gradient = "stop" (release)
   bias_oam_through      the same with the OAM, train.oam_gradient = "through"
-Budget: ``--steps`` training steps (default 100 at batch 2; one epoch of 2 scenes x 2 cameras is
-148 steps and the one-cycle schedule spans 1 epoch + 100 steps, so the lr ends at about 66 % of
-its peak), no validation; then the
-evaluation of experiments/synthetic_benchmark.py on both held-out scenes (exact labels).
+The one-cycle schedule spans the row's epochs + 100 steps (the release's length), so the lr ends
+near 20 % of its peak; no validation. Then the evaluation of experiments/synthetic_benchmark.py on
+both held-out scenes (exact labels). ``--max-steps`` caps every row (smoke tests).
 Each row is trained with ``evloc train`` into ``--runs/<row>``; a finished row's result is kept in
 ``<runs>/<row>/result.json`` and not redone. The table is printed and written to
 ``<runs>/table.md``.
@@ -30,25 +31,26 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
-CLEAN = "['synth_train_0', 'synth_train_1']"
+CLEAN = str([f"synth_train_{k}" for k in range(6)])
 BIASED = "['synth_biased_0', 'synth_biased_1']"
 ROWS = {
-    "tsts": ("TSTS", [f"data.train_sequences={CLEAN}"]),
-    "ts": ("TS", [f"data.train_sequences={CLEAN}", "data.representation='ts'"]),
-    "voxel": ("voxel grid (10 bins)", [f"data.train_sequences={CLEAN}",
-                                       "data.representation='voxel'", "model.event_channels=10"]),
-    "bias_off": ("biased labels, OAM off", [f"data.train_sequences={BIASED}"]),
-    "bias_oam_stop": ("biased labels, OAM, gradient stop",
-                      [f"data.train_sequences={BIASED}", "model.oam=true",
-                       "train.oam_gradient='stop'"]),
-    "bias_oam_through": ("biased labels, OAM, gradient through",
-                         [f"data.train_sequences={BIASED}", "model.oam=true",
-                          "train.oam_gradient='through'"]),
+CLEAN_BUDGET = [f"data.train_sequences={CLEAN}", "train.epochs=2"]
+BIASED_BUDGET = [f"data.train_sequences={BIASED}", "data.representation='ts'", "train.epochs=6"]
+ROWS = {
+    "tsts": ("TSTS", CLEAN_BUDGET + ["data.representation='tsts'"]),
+    "ts": ("TS", CLEAN_BUDGET + ["data.representation='ts'"]),
+    "voxel": ("voxel grid (10 bins)", CLEAN_BUDGET + ["data.representation='voxel'",
+                                                      "model.event_channels=10"]),
+    "bias_off": ("biased labels, TS, OAM off", BIASED_BUDGET),
+    "bias_oam_stop": ("biased labels, TS, OAM, gradient stop",
+                      BIASED_BUDGET + ["model.oam=true", "train.oam_gradient='stop'"]),
+    "bias_oam_through": ("biased labels, TS, OAM, gradient through",
+                         BIASED_BUDGET + ["model.oam=true", "train.oam_gradient='through'"]),
 }
-BUDGET = ["train.epochs=1", "train.val_every=1000", "train.keep=1", "train.log_every=10"]
+BUDGET = ["train.val_every=1000", "train.keep=1", "train.log_every=10"]
 
 
-def run_row(name: str, data: str, runs: Path, steps: int) -> dict:
+def run_row(name: str, data: str, runs: Path, max_steps: int | None, cache: str = "") -> dict:
     from synthetic_benchmark import CONFIG, TEST_SEQUENCES, evaluate_sequences, train
 
     from evloc_jax.config import load_config
@@ -59,8 +61,10 @@ def run_row(name: str, data: str, runs: Path, steps: int) -> dict:
     if done.exists():
         return json.loads(done.read_text())
     label, overrides = ROWS[name]
-    overrides = BUDGET + overrides
-    extra = [a for o in overrides for a in ("--set", o)] + ["--max-steps", str(steps)]
+    overrides = BUDGET + overrides + ([f"data.cache_dir='{cache}'"] if cache else [])
+    extra = [a for o in overrides for a in ("--set", o)]
+    if max_steps is not None:
+        extra += ["--max-steps", str(max_steps)]
     if "model.oam=true" in overrides:
         extra += ["--points-size", "65536"]
     t0 = time.time()
@@ -73,7 +77,7 @@ def run_row(name: str, data: str, runs: Path, steps: int) -> dict:
     _, records, summary = evaluate_sequences(cfg, model, variables, TEST_SEQUENCES, None)
     metrics = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
     last = [m for m in metrics if m["split"] == "train"][-1]
-    result = {"row": name, "label": label, "overrides": overrides, "steps": steps,
+    result = {"row": name, "label": label, "overrides": overrides, "steps": last["step"],
               "train_s": train_s, "eval_s": time.time() - t1, "train_epe_last": last["epe"],
               "summary": summary}
     done.write_text(json.dumps(result, indent=1))
@@ -101,7 +105,8 @@ def main() -> int:
     p.add_argument("--data", default="/work/synthdata/seq")
     p.add_argument("--runs", default="runs/ablations")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated, of {list(ROWS)}")
-    p.add_argument("--steps", type=int, default=100, help="training steps per row")
+    p.add_argument("--cache", default="", help="data.cache_dir of the rows (evloc preprocess)")
+    p.add_argument("--max-steps", type=int, help="cap on the training steps of every row")
     a = p.parse_args()
     names = [r.strip() for r in a.rows.split(",") if r.strip()]
     for n in names:
@@ -113,7 +118,7 @@ def main() -> int:
     runs = Path(a.runs)
     results = []
     for n in names:
-        results.append(run_row(n, a.data, runs, a.steps))
+        results.append(run_row(n, a.data, runs, a.max_steps, a.cache))
         print(table(results[-1:]).splitlines()[-1], flush=True)
     text = table(results)
     print(text)

@@ -1,8 +1,10 @@
 """TSTS, the time surface with temporal decay and denoising of EVLoc (SPEC section 3).
 
 The reference implementation: a ``lax.scan`` over the events in time order. Per event only a
-(2P+1)^2 patch (P = max(R, r)) of the state is read and written with dynamic_slice /
-dynamic_update_slice. The state is padded by P on every side so that no clipping logic sits in
+(2P+1)^2 patch (P = max(R, r)) of the event's polarity channel is read and written with
+dynamic_slice / dynamic_update_slice (the state is channel-major, (2, H, W), so the patch is one
+channel: half the work of a (K, K, 2) patch, ~1.8x faster on CPU), then the (2r+1)^2 x 2 window
+of the denoising count is read back. The state is padded by P on every side so that no clipping logic sits in
 the hot loop; padding pixels stay at the floor value, so they are never active and never count.
 
 Times reach the device as float32 microseconds relative to the window start t0 plus t0 itself
@@ -89,34 +91,32 @@ def _tsts_single(
         times, floor, offset = t_rel, (-start_abs if clip == "release" else 0.0), 0.0
     floor = jnp.asarray(floor, jnp.float32)
     alpha = jnp.float32(alpha)
-    # static masks over one (K, K, 2) patch
-    dy = jnp.arange(K)[:, None, None] - P
-    dx = jnp.arange(K)[None, :, None] - P
+    # static masks over one (K, K) patch of the event's channel
+    dy = jnp.arange(K)[:, None] - P
+    dx = jnp.arange(K)[None, :] - P
     in_decay = (jnp.abs(dy) <= R) & (jnp.abs(dx) <= R)
     is_centre = (dy == 0) & (dx == 0)
-    chan = jnp.arange(2)[None, None, :]
-    lo, hi = P - r, P + r + 1
 
     def step(state, ev):
         code, ti = ev
         # unpack x | y | channel | valid (one int32 per event: fewer slices per step)
         xi, yi = code & 0x7FFF, (code >> 15) & 0x7FFF
         ci, vi = (code >> 30) & 1, code < 0
-        patch = lax.dynamic_slice(state, (yi, xi, 0), (K, K, 2))
-        mine = (chan == ci) & vi
-        # 1. decay the active pixels of the event's channel: s - (t - s) / alpha, clipped at the floor
+        # only the event's channel decays: read and write a (1, K, K) patch of it
+        patch = lax.dynamic_slice(state, (ci, yi, xi), (1, K, K))[0]
+        # 1. decay the active pixels: s - (t - s) / alpha, clipped at the floor
         decayed = jnp.maximum(patch - (ti - patch) / alpha, floor)
-        patch = jnp.where(mine & in_decay & (patch > floor), decayed, patch)
+        patch = jnp.where(vi & in_decay & (patch > floor), decayed, patch)
         # 2. the centre takes the event's time
-        patch = jnp.where(mine & is_centre, ti, patch)
+        patch = jnp.where(vi & is_centre, ti, patch)
         # the barrier keeps the patch arithmetic out of the update's fusion, so XLA writes the
-        # (K, K, 2) patch in place instead of rewriting the whole state every event
+        # patch in place instead of rewriting the whole state every event
         patch = lax.optimization_barrier(patch)
-        state = lax.dynamic_update_slice(state, patch, (yi, xi, 0))
-        # 3. active rate in the (2r+1)^2 window, clipped to the image. Read back from the updated
-        # state (reading the patch would make XLA copy the whole state: no in-place update)
-        win = lax.dynamic_slice(state, (yi + P - r, xi + P - r, 0), (2 * r + 1, 2 * r + 1, 2))
-        active = jnp.any(win > floor, axis=-1)
+        state = lax.dynamic_update_slice(state, patch[None], (ci, yi, xi))
+        # 3. active rate (either channel) in the (2r+1)^2 window, clipped to the image. Read back
+        # from the updated state (reading the patch would make XLA copy the whole state)
+        win = lax.dynamic_slice(state, (0, yi + P - r, xi + P - r), (2, 2 * r + 1, 2 * r + 1))
+        active = jnp.any(win > floor, axis=0)
         n_in = (jnp.minimum(xi + r, W - 1) - jnp.maximum(xi - r, 0) + 1) * (
             jnp.minimum(yi + r, H - 1) - jnp.maximum(yi - r, 0) + 1
         )
@@ -128,9 +128,10 @@ def _tsts_single(
     # channel index: 0 = positive polarity
     c = jnp.where(p > 0, 0, 1).astype(jnp.int32)
     code = x | (y << 15) | (c << 30) | jnp.where(valid, jnp.int32(-(2**31)), jnp.int32(0))
-    state0 = jnp.full((H + 2 * P, W + 2 * P, 2), floor, jnp.float32)
+    # channel-major state (2, H + 2P, W + 2P): an event's patch is one contiguous channel
+    state0 = jnp.full((2, H + 2 * P, W + 2 * P), floor, jnp.float32)
     state, remove = lax.scan(step, state0, (code, times), unroll=unroll)
-    frame = state[P : P + H, P : P + W, :]
+    frame = jnp.moveaxis(state[:, P : P + H, P : P + W], 0, -1)
     # 4./5. the latest event at each pixel decides; marked pixels are zeroed in both channels
     order = jnp.where(valid, jnp.arange(n, dtype=jnp.int32), -1)
     last = jnp.full((H * W,), -1, jnp.int32).at[jnp.clip(y * W + x, 0, H * W - 1)].max(order, mode="promise_in_bounds")
