@@ -7,8 +7,9 @@ the evaluation (``pose.evaluate``) writes the table, ``samples.csv``, ``summary.
 ``errors.png`` and overlays to ``--out`` (default ``./evloc_demo``).
 
 The network and data settings come from the checkpoint's own config (an orbax checkpoint saves
-it; a ``.pth`` uses the TOML of the same stem beside it, or ``--config``). The simulated camera defaults to ``DEMO_SIMULATION``, which must
-match the data the shipped checkpoint was trained on.
+it; a ``.pth`` uses the TOML of the same stem beside it, or ``--config``). The simulated camera
+and flight are ``data.synthetic.presets.SMALL_SENSOR``, those of the shipped checkpoint's
+training data.
 """
 
 from __future__ import annotations
@@ -16,14 +17,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from evloc_jax.data.synthetic.presets import SMALL_SENSOR
+
 HELP = "simulate a small held-out sequence and localise it with the shipped checkpoint"
 
 # the one place that names the shipped checkpoint: a release-style .pth (one file, so that
 # package-data "assets/*" installs it) with its experiment config beside it (demo_small.toml)
 DEFAULT_CKPT = Path(__file__).resolve().parent / "assets" / "demo_small.pth"
-# simulated camera and flight of the demo (SimulationConfig fields); keep in step with the
-# training data of DEFAULT_CKPT
-DEMO_SIMULATION = {"width": 160, "height": 120, "duration": 1.5}
+# simulated camera and flight of the demo: the training data's (SimulationConfig fields)
+DEMO_DURATION = 2.0  # seconds: 40 poses at 20 Hz
+DEMO_MARGIN = 3  # poses skipped at each end (the windows of the first poses are partial)
 DEMO_SEQUENCE = "demo_heldout"
 
 
@@ -34,11 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="evloc_demo", help="output folder (default ./evloc_demo)")
     parser.add_argument("--seed", type=int, default=2024,
                         help="seed of the simulated sequence and its perturbations (held out)")
-    parser.add_argument("--width", type=int, default=DEMO_SIMULATION["width"], help="image width, px")
-    parser.add_argument("--height", type=int, default=DEMO_SIMULATION["height"], help="image height, px")
-    parser.add_argument("--duration", type=float, default=DEMO_SIMULATION["duration"],
-                        help="seconds simulated (10 poses per second)")
-    parser.add_argument("--margin", type=int, default=2, help="poses skipped at each end")
+    parser.add_argument("--width", type=int, default=SMALL_SENSOR["width"],
+                        help="image width, px (default: the shipped checkpoint's training camera)")
+    parser.add_argument("--height", type=int, default=SMALL_SENSOR["height"], help="image height, px")
+    parser.add_argument("--duration", type=float, default=DEMO_DURATION,
+                        help=f"seconds simulated ({SMALL_SENSOR['pose_rate_hz']:.0f} poses per second)")
+    parser.add_argument("--margin", type=int, default=DEMO_MARGIN, help="poses skipped at each end")
     parser.add_argument("--iters", type=int, default=None, help="RAFT iterations (default eval.iters)")
     parser.add_argument("--overlays", type=int, default=4, help="samples drawn as overlays")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -64,8 +68,9 @@ def simulate(out_dir: Path, args, representation: str):
 
     from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
 
-    sim = SimulationConfig(width=args.width, height=args.height, duration=args.duration,
-                           right_camera=False, grayscale=representation == "grayscale")
+    sensor = {**SMALL_SENSOR, "width": args.width, "height": args.height,
+              "grayscale": representation == "grayscale"}
+    sim = SimulationConfig(**sensor, duration=args.duration, right_camera=False)
     with tqdm(total=sim.duration, disable=args.no_progress, desc="simulate",
               unit="s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}]") as bar:
         simulate_sequence(out_dir, DEMO_SEQUENCE, sim, seed=args.seed,

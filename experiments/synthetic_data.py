@@ -16,10 +16,13 @@ by the simulator), which is about 10x cheaper than the default 0.1 ms floor on t
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
-SENSOR = dict(width=160, height=128, supersample=1, pose_rate_hz=20.0, speed=0.5,
-              min_render_dt_us=1000, max_log_step=3.0, grayscale=False)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from evloc_jax.data.synthetic.presets import SMALL_SENSOR as SENSOR  # noqa: E402
 BIAS = dict(gt_offset_deg=1.0, gt_offset_m=0.05)
 
 # name -> (seed, duration s, right camera, extra SimulationConfig fields)

@@ -57,12 +57,12 @@ def run_demo(tmp_path, capsys):
 def check_outputs(out, text):
     assert "initial" in text and "refined" in text and "outliers" in text and "seed 9" in text
     summary = json.loads((out / "summary.json").read_text())
-    # 1 s at 10 Hz = 11 poses, 2 skipped at each end
-    assert summary["samples"] == 7 and summary["evaluated"] + summary["empty_views"] == 7
+    # 1 s at 20 Hz (the small sensor's pose rate) = 21 poses, 3 skipped at each end
+    assert summary["samples"] == 15 and summary["evaluated"] + summary["empty_views"] == 15
     assert summary["initial"]["t_mean_cm"] > 5 and summary["epe_px"] > 0
     with open(out / "samples.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 7 and {r["sequence"] for r in rows} == {"demo_heldout"}
+    assert len(rows) == 15 and {r["sequence"] for r in rows} == {"demo_heldout"}
     assert all(float(r["init_t_cm"]) > 0 for r in rows)
     assert (out / "data" / "demo_heldout_data.h5").is_file()
     assert (out / "data" / "demo_heldout_seed9_perturbations.csv").is_file()

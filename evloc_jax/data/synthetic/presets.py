@@ -1,0 +1,13 @@
+"""Named simulator settings shared by the synthetic benchmark, the ablations and ``evloc demo``.
+
+``SMALL_SENSOR``: the camera and flight of the shipped small checkpoint's training data
+(``experiments/synthetic_data.py``) and of the demo's held-out sequence, which must match: the
+network only knows this focal length, resolution, event density and pose rate.
+160 x 128 px (focal 128 px), 20 poses/s (100 ms windows overlapping by half), 0.5 m/s flight, one
+sample per pixel, renders at least 1 ms apart with a 3-step refinement threshold (crossings in
+between are interpolated linearly; ~10x cheaper than the defaults on textured scenes), no
+grayscale frames.
+"""
+
+SMALL_SENSOR = dict(width=160, height=128, supersample=1, pose_rate_hz=20.0, speed=0.5,
+                    min_render_dt_us=1000, max_log_step=3.0, grayscale=False)
