@@ -3,12 +3,15 @@
     python experiments/ablations.py --data /work/synthdata/seq [--cache DIR] [--rows tsts,ts,...]
 
 Rows (every row: configs/synthetic_small.toml with a reduced budget, seed 0):
-  tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels: the six training scenes
-                        synth_train_0..5, 2 epochs (450 steps of batch 4)
-  bias_off              TS on synth_biased_0/1 (the scenes and events of synth_train_0/1, labels
-                        offset by up to 1 deg / 5 cm per pose: the simulator's ground-truth offset
-                        knob), no OAM, 6 epochs (444 steps)
-  bias_oam_stop         the same with the OAM, train.oam_gradient = "stop" (release)
+  tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels, from scratch: the six
+                        training scenes synth_train_0..5, 3 epochs (675 steps of batch 4)
+  bias_off              fine-tuning of the main TS run (``--bias-init``, default
+                        runs/synthetic_small: configs/synthetic_small.toml's full training) on
+                        synth_biased_0/1 (the scenes and events of synth_train_0/1, labels offset
+                        by up to 1 deg / 5 cm per pose: the simulator's ground-truth offset knob),
+                        no OAM, 3 epochs (222 steps), lr 1e-4
+  bias_oam_stop         the same with the OAM (its head freshly initialised, the rest from the
+                        main run), train.oam_gradient = "stop" (release)
   bias_oam_through      the same with the OAM, train.oam_gradient = "through"
 The one-cycle schedule spans the row's epochs + 100 steps (the release's length), so the lr ends
 near 20 % of its peak; no validation. Then the evaluation of experiments/synthetic_benchmark.py on
@@ -34,8 +37,10 @@ sys.path.insert(0, str(ROOT / "experiments"))
 CLEAN = str([f"synth_train_{k}" for k in range(6)])
 BIASED = "['synth_biased_0', 'synth_biased_1']"
 ROWS = {
-CLEAN_BUDGET = [f"data.train_sequences={CLEAN}", "train.epochs=2"]
-BIASED_BUDGET = [f"data.train_sequences={BIASED}", "data.representation='ts'", "train.epochs=6"]
+CLEAN_BUDGET = [f"data.train_sequences={CLEAN}", "train.epochs=3"]
+# fine-tuning of the main run (--bias-init) on the biased labels, lr 1e-4 one-cycle
+BIASED_BUDGET = [f"data.train_sequences={BIASED}", "data.representation='ts'", "train.epochs=3",
+                 "train.lr=1e-4"]
 ROWS = {
     "tsts": ("TSTS", CLEAN_BUDGET + ["data.representation='tsts'"]),
     "ts": ("TS", CLEAN_BUDGET + ["data.representation='ts'"]),
@@ -50,7 +55,8 @@ ROWS = {
 BUDGET = ["train.val_every=1000", "train.keep=1", "train.log_every=10"]
 
 
-def run_row(name: str, data: str, runs: Path, max_steps: int | None, cache: str = "") -> dict:
+def run_row(name: str, data: str, runs: Path, max_steps: int | None, cache: str = "",
+            bias_init: str = "") -> dict:
     from synthetic_benchmark import CONFIG, TEST_SEQUENCES, evaluate_sequences, train
 
     from evloc_jax.config import load_config
@@ -62,6 +68,11 @@ def run_row(name: str, data: str, runs: Path, max_steps: int | None, cache: str 
         return json.loads(done.read_text())
     label, overrides = ROWS[name]
     overrides = BUDGET + overrides + ([f"data.cache_dir='{cache}'"] if cache else [])
+    if name.startswith("bias_"):
+        if not (Path(bias_init) / "checkpoints").is_dir():
+            raise SystemExit(f"row {name} fine-tunes {bias_init}, which has no checkpoints: train "
+                             "configs/synthetic_small.toml first or pass --bias-init")
+        overrides.append(f"train.init_from='{Path(bias_init) / 'checkpoints'}'")
     extra = [a for o in overrides for a in ("--set", o)]
     if max_steps is not None:
         extra += ["--max-steps", str(max_steps)]
@@ -107,6 +118,8 @@ def main() -> int:
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated, of {list(ROWS)}")
     p.add_argument("--cache", default="", help="data.cache_dir of the rows (evloc preprocess)")
     p.add_argument("--max-steps", type=int, help="cap on the training steps of every row")
+    p.add_argument("--bias-init", default="runs/synthetic_small",
+                   help="run folder that the biased-label rows fine-tune")
     a = p.parse_args()
     names = [r.strip() for r in a.rows.split(",") if r.strip()]
     for n in names:
@@ -118,7 +131,7 @@ def main() -> int:
     runs = Path(a.runs)
     results = []
     for n in names:
-        results.append(run_row(n, a.data, runs, a.max_steps, a.cache))
+        results.append(run_row(n, a.data, runs, a.max_steps, a.cache, a.bias_init))
         print(table(results[-1:]).splitlines()[-1], flush=True)
     text = table(results)
     print(text)

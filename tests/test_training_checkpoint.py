@@ -110,3 +110,24 @@ def test_weights_of_another_model_are_refused(tmp_path, state):
     wide = create_train_state(StandIn(features=4), tiny_config(), jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="array"):
         load_weights(tmp_path, wide.params, wide.batch_stats)
+
+
+def test_fine_tuning_keeps_modules_the_checkpoint_lacks(tmp_path, state):
+    """Adding a module (the OAM's offset_head on a plain RAFT): shared modules come from the
+    checkpoint, the new one keeps its initialisation and is named in a warning; a checkpoint
+    module that the model lacks is refused."""
+    from evloc_jax.training.checkpoint import FreshModulesWarning
+
+    Checkpointer(tmp_path).save(bumped(state, 5), config=tiny_config())
+    fresh = {"kernel": jnp.full((3, 2), 7.0)}
+    template = {**state.params, "offset_head": fresh}
+    with pytest.warns(FreshModulesWarning, match="offset_head"):
+        params, stats = load_weights(tmp_path, template, state.batch_stats)
+    assert set(params) == set(template)
+    assert np.array_equal(params["offset_head"]["kernel"], fresh["kernel"])
+    shared = {k: v for k, v in params.items() if k != "offset_head"}
+    assert leaves_equal(shared, bumped(state, 5).params)
+    assert leaves_equal(stats, state.batch_stats)
+    smaller = {k: v for k, v in state.params.items() if k != "aux"}
+    with pytest.raises(ValueError, match="lacks \\(aux\\)"):
+        load_weights(tmp_path, smaller, state.batch_stats)

@@ -25,6 +25,10 @@ from evloc_jax.config import config_from_dict, config_to_dict, diff_configs
 RESUMABLE_CHANGES = ("train.workdir", "train.log_every", "train.epochs")
 
 
+class FreshModulesWarning(UserWarning):
+    """Fine-tuning: some modules of the model are not in the checkpoint (kept as initialised)."""
+
+
 class CheckpointFallbackWarning(UserWarning):
     """A checkpoint step could not be read; an older one was used."""
 
@@ -131,10 +135,33 @@ def _same_structure(template, restored, path):
     return jax.tree.unflatten(treedef, leaves_r)
 
 
+def _merge_modules(want: dict, got: dict, where) -> tuple[dict, list[str]]:
+    """``want``'s top-level modules filled from ``got``; modules that ``got`` lacks keep their
+    values (returned by name). A module of ``got`` that ``want`` lacks, or any shape mismatch
+    inside a shared module, is an error."""
+    extra = sorted(set(got) - set(want))
+    if extra:
+        raise ValueError(f"{where}: the checkpoint has modules this model lacks ({', '.join(extra)}):"
+                         " different [model] settings?")
+    out, fresh = {}, []
+    for name, value in want.items():
+        if name in got:
+            if jax.tree.structure(value) != jax.tree.structure(got[name]):
+                raise ValueError(f"{where}: module {name} does not fit this model "
+                                 "(different [model] settings?)")
+            out[name] = _same_structure(value, got[name], f"{where} ({name})")
+        else:
+            out[name], fresh = value, fresh + [name]
+    return out, fresh
+
+
 def load_weights(path: str | Path, params, batch_stats):
     """Params and batch_stats of the best (else latest) checkpoint under ``path`` (fine-tuning).
 
-    params, batch_stats: templates of the current model; the checkpoint must match their shapes.
+    params, batch_stats: templates of the current model (fresh initialisation). Every module of
+    the checkpoint must exist in the model with the same shapes; modules of the model that the
+    checkpoint lacks (e.g. the OAM's ``offset_head`` when fine-tuning a plain RAFT with the OAM)
+    keep their initialisation, with a ``FreshModulesWarning`` naming them.
     """
     path = Path(path)
     for which in ("best", "latest"):
@@ -150,12 +177,16 @@ def load_weights(path: str | Path, params, batch_stats):
                 warnings.warn(f"checkpoint {folder / str(step)} is unreadable ({err}); trying older",
                               CheckpointFallbackWarning, stacklevel=2)
                 continue
-            got = {"params": restored.state["params"], "batch_stats": restored.state["batch_stats"]}
-            want = {"params": params, "batch_stats": batch_stats}
-            if jax.tree.structure(got) != jax.tree.structure(want):
-                raise ValueError(f"{folder / str(step)}: its parameters do not fit this model "
-                                 "(different [model] settings?)")
-            tree = _same_structure(want, got, folder / str(step))
-            return tree["params"], tree["batch_stats"]
+            where = folder / str(step)
+            new_params, fresh = _merge_modules(dict(params), dict(restored.state["params"]), where)
+            if len(fresh) == len(new_params):
+                raise ValueError(f"{where}: no module of the checkpoint is in this model")
+            new_stats, _ = _merge_modules(dict(batch_stats or {}),
+                                          dict(restored.state["batch_stats"] or {}), where)
+            if fresh:
+                warnings.warn(f"train.init_from = {path}: modules {', '.join(fresh)} are not in "
+                              "the checkpoint and keep their fresh initialisation",
+                              FreshModulesWarning, stacklevel=2)
+            return new_params, new_stats
     raise FileNotFoundError(f"train.init_from = {path}: no readable checkpoint under {path}/best "
                             f"or {path}/latest")
