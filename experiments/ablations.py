@@ -36,7 +36,6 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 CLEAN = str([f"synth_train_{k}" for k in range(6)])
 BIASED = "['synth_biased_0', 'synth_biased_1']"
-ROWS = {
 CLEAN_BUDGET = [f"data.train_sequences={CLEAN}", "train.epochs=3"]
 # fine-tuning of the main run (--bias-init) on the biased labels, lr 1e-4 one-cycle
 BIASED_BUDGET = [f"data.train_sequences={BIASED}", "data.representation='ts'", "train.epochs=3",
