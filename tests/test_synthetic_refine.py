@@ -74,3 +74,23 @@ def test_events_match_a_brute_force_fine_step_render():
     key_a, key_b = (ya * 48 + xa) * 2 + pa, (yb * 48 + xb) * 2 + pb
     near = [np.abs(ta[key_a == k] - t).min(initial=10**9) for k, t in zip(key_b, tb)]
     assert np.mean(np.array(near) <= 500) >= 0.9, np.percentile(near, [50, 90])
+
+
+def test_pixel_filter_equals_blur_then_box_filter():
+    """``_finish`` applies PSF and box filter as one strided filter: compare with a plain numpy
+    Gaussian blur of the sub-samples (edge replicated, radius ceil(3 sigma)), then the ss x ss mean."""
+    from evloc_jax.data.synthetic.render import LOG_EPS, _finish
+
+    rng = np.random.default_rng(0)
+    H, W, ss, sigma = 7, 9, 2, 1.0
+    sub = rng.uniform(0.05, 1.0, (H * ss, W * ss)).astype(np.float32)
+    s = sigma * ss
+    r = int(np.ceil(3 * s))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / s) ** 2)
+    k /= k.sum()
+    pad = np.pad(sub.astype(np.float64), r, mode="edge")
+    rows = np.stack([np.convolve(row, k, mode="valid") for row in pad])
+    blur = np.stack([np.convolve(col, k, mode="valid") for col in rows.T]).T
+    want = np.log(blur.reshape(H, ss, W, ss).mean(axis=(1, 3)) + LOG_EPS)
+    got = np.asarray(_finish(sub.reshape(-1), height=H, width=W, ss=ss, psf_sigma=sigma))
+    np.testing.assert_allclose(got, want, atol=2e-6)

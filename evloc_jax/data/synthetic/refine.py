@@ -4,8 +4,8 @@ Full frames are rendered at a coarse interval; only the image tiles (``tile`` x 
 in which some pixel's log intensity changes by more than ``step`` between two samples are
 re-rendered at the midpoint time, recursively, until every tile's consecutive samples differ by
 at most ``step`` at every pixel (or the sub-interval reaches ``min_dt_us``). The re-renders of one
-bisection level are batched into one jitted call over tiles (each with its own pose), padded to a
-power-of-four bucket so the ray caster compiles a handful of times. Events are then generated per
+bisection level are batched into jitted calls over tiles (each with its own pose), at most 64
+tiles per call padded to a multiple of 16 (``chunks``), so the ray caster compiles four times. Events are then generated per
 pixel from its own tile's (time, log intensity) samples with linear interpolation between them.
 """
 
@@ -48,12 +48,24 @@ def tile_pixels(height: int, width: int, tile: int) -> np.ndarray:
 
 
 def bucket(n: int, smallest: int = 16) -> int:
-    """Smallest power of four times ``smallest`` that holds n: the padded batch size of a tile
-    render (few sizes, so few compiles; at most 4x padding, on the rarer large batches)."""
+    """Smallest power of four times ``smallest`` that holds n (kept for callers that want few
+    sizes; the simulator pads with ``chunks`` instead)."""
     size = smallest
     while size < n:
         size *= 4
     return size
+
+
+def chunks(n: int, step: int = 16, largest: int = 64) -> list[tuple[int, int, int]]:
+    """Split a batch of n into calls of at most ``largest`` items, each padded to a multiple of
+    ``step``: [(start, stop, padded size)]. Only ``largest // step`` sizes ever occur (few
+    compiles) and at most ``step - 1`` padded items per batch (power-of-four buckets padded the
+    simulator's tile batches by 2.2x on average)."""
+    out = []
+    for start in range(0, n, largest):
+        stop = min(n, start + largest)
+        out.append((start, stop, -(-(stop - start) // step) * step))
+    return out
 
 
 def refine_interval(render_tiles: Callable, F0: np.ndarray, F1: np.ndarray, t0: int, t1: int, *,

@@ -138,14 +138,15 @@ def _hit_local(arrays, origin, dirs, t, box):
     return p_local, jnp.stack([take(h[:, i]) for i in range(3)], axis=1)
 
 
-def cast_rays(arrays, origin, dirs):
+def cast_rays(arrays, origin, dirs, kinds=None):
     """Nearest hit of rays ``origin + t * dirs`` (origin (3,), dirs (N, 3), world frame).
 
     Returns t (N,) metres along dirs, box (N,) int32, the hit point in the box's frame p_local
     (N, 3) and that box's half extents (N, 3). The stages are jitted separately on purpose: fused
     into one program, XLA's CPU backend recomputes the unrolled box loop for every output.
     """
-    t, box = _nearest_hit(arrays, origin, dirs)
+    kinds = box_kinds(arrays) if kinds is None else kinds
+    t, box = _nearest_hit_k(arrays, origin, dirs, kinds)
     p_local, half = _hit_local(arrays, origin, dirs, t, box)
     return t, box, p_local, half
 
@@ -215,37 +216,59 @@ def _rays(T_W_C, intr, height, width, ss):
     return jnp.stack([R[i, 0] * xc + R[i, 1] * yc + R[i, 2] for i in range(3)], axis=1)
 
 
-def _blur(img, sigma):
-    """Separable Gaussian blur (edge-replicated) of an (H, W) image, sigma in pixels (static)."""
-    radius = int(np.ceil(3 * sigma))
-    x = np.arange(-radius, radius + 1)
-    k = np.exp(-0.5 * (x / sigma) ** 2)
-    k = jnp.asarray(k / k.sum(), jnp.float32)
-    pad = jnp.pad(img, radius, mode="edge")
-    rows = sum(k[i] * pad[:, i : i + img.shape[1]] for i in range(2 * radius + 1))
-    return sum(k[i] * rows[i : i + img.shape[0], :] for i in range(2 * radius + 1))
+def pixel_weights(ss: int, psf_sigma: float) -> np.ndarray:
+    """(2 R + ss,) 1-D weights from sub-samples to a pixel: the Gaussian PSF (sigma ``psf_sigma``
+    px, at sub-sample resolution, radius R = ``psf_halo``) followed by the mean of the pixel's ss
+    sub-samples. Pixel p of a row then is ``sum_e w[e] * row[ss * p - R + e]`` (sub-sample
+    indices, edge-clamped), the same linear map as blurring all sub-samples and box-filtering."""
+    radius = psf_halo(ss, psf_sigma)
+    if radius:
+        x = np.arange(-radius, radius + 1)
+        k = np.exp(-0.5 * (x / (psf_sigma * ss)) ** 2)
+        k = k / k.sum()
+    else:
+        k = np.ones(1)
+    return np.convolve(k, np.full(ss, 1.0 / ss))
+
+
+def _pixel_filter(x, w, ss: int, axis: int):
+    """Valid strided correlation along ``axis``: out[i] = sum_e w[e] x[ss i + e], i < (n - len(w))
+    // ss + 1 (w static numpy). The separable pixel filter costs 2R + ss taps per output pixel
+    instead of 2 (2R + 1) taps per blurred sub-sample."""
+    n_out = (x.shape[axis] - w.size) // ss + 1
+    sl = lambda e: jax.lax.slice_in_dim(x, e, e + ss * (n_out - 1) + 1, stride=ss, axis=axis)
+    return sum(float(w[e]) * sl(e) for e in range(w.size))
+
+
+def _filter_log(intensity, ss: int, psf_sigma: float):
+    """(..., n_r, n_c) sub-sample intensities with a halo of ``psf_halo`` sub-samples on every
+    side -> (..., (n_r - 2R) / ss, (n_c - 2R) / ss) pixel log intensity."""
+    w = pixel_weights(ss, psf_sigma)
+    intensity = _pixel_filter(intensity, w, ss, axis=intensity.ndim - 1)
+    intensity = _pixel_filter(intensity, w, ss, axis=intensity.ndim - 2)
+    return jnp.log(intensity + LOG_EPS)
 
 
 @partial(jax.jit, static_argnames=("height", "width", "ss", "psf_sigma"))
 def _finish(intensity, *, height, width, ss, psf_sigma):
     """Blur the sub-samples by the PSF (at sub-sample resolution, so one sub-sample flipping as an
-    edge crosses it moves a pixel only a little), box-filter ss x ss, take the log: (H, W)."""
+    edge crosses it moves a pixel only a little; edge-replicated), box-filter ss x ss, take the
+    log: (H, W). Blur and box filter are applied as one strided filter (``pixel_weights``)."""
     intensity = intensity.reshape(height * ss, width * ss)
-    if psf_sigma > 0:
-        intensity = _blur(intensity, psf_sigma * ss)
-    intensity = intensity.reshape(height, ss, width, ss).mean(axis=(1, 3))
-    return jnp.log(intensity + LOG_EPS)
+    intensity = jnp.pad(intensity, psf_halo(ss, psf_sigma), mode="edge")
+    return _filter_log(intensity, ss, psf_sigma)
 
 
-def render_log_intensity(arrays, T_W_C, intr, *, height, width, ss=2, psf_sigma=0.0):
+def render_log_intensity(arrays, T_W_C, intr, *, height, width, ss=2, psf_sigma=0.0, kinds=None):
     """Log intensity (H, W) float32 seen by a camera at T_W_C (4, 4: camera to world).
 
     intr: (4,) [fx, fy, cx, cy] pixels. ss: supersampling factor per axis. psf_sigma: Gaussian
-    lens blur in pixels (0 = none), applied to the linear intensity.
+    lens blur in pixels (0 = none), applied to the linear intensity. kinds: ``box_kinds(arrays)``
+    if the caller has them.
     """
     T_W_C = jnp.asarray(T_W_C, jnp.float32)
     dirs = _rays(T_W_C, jnp.asarray(intr, jnp.float32), height, width, ss)
-    _, box, p_local, half = cast_rays(arrays, T_W_C[:3, 3], dirs)
+    _, box, p_local, half = cast_rays(arrays, T_W_C[:3, 3], dirs, kinds)
     intensity = shade(arrays, box, p_local, half)
     return _finish(intensity, height=height, width=width, ss=ss, psf_sigma=float(psf_sigma))
 
@@ -268,7 +291,7 @@ def _tile_rays(T_W_C, intr, corners, *, height, width, ss, tile, halo):
     """World-frame ray directions (K, n*n, 3), n = tile*ss + 2*halo, of the sub-samples of K
     square tiles (top-left pixels ``corners`` (K, 2) int32 [row, col]) grown by ``halo``
     sub-samples; each tile has its own pose T_W_C (K, 4, 4). Sub-samples outside the image are
-    clamped to its border (the edge replication of ``_blur``)."""
+    clamped to its border (the edge replication of ``_finish``)."""
     fx, fy, cx, cy = intr[0], intr[1], intr[2], intr[3]
     a = jnp.arange(tile * ss + 2 * halo)
     rows = jnp.clip(corners[:, 0:1] * ss - halo + a, 0, height * ss - 1).astype(jnp.float32)
@@ -286,28 +309,19 @@ _hit_local_tiles = jax.jit(jax.vmap(_hit_local, in_axes=(None, 0, 0, 0, 0)))
 @partial(jax.jit, static_argnames=("tile", "ss", "psf_sigma"))
 def _finish_tiles(intensity, *, tile, ss, psf_sigma):
     """(K, n, n) sub-sample intensities of grown tiles -> (K, tile, tile) log intensity: the same
-    PSF blur as ``_finish`` (valid part only, the halo supplies the neighbours), box filter, log."""
-    halo = psf_halo(ss, psf_sigma)
-    if halo:
-        x = np.arange(-halo, halo + 1)
-        k = np.exp(-0.5 * (x / (psf_sigma * ss)) ** 2)
-        k = jnp.asarray(k / k.sum(), jnp.float32)
-        m = tile * ss
-        rows = sum(k[i] * intensity[:, :, i : i + m] for i in range(2 * halo + 1))
-        intensity = sum(k[i] * rows[:, i : i + m, :] for i in range(2 * halo + 1))
-    K = intensity.shape[0]
-    intensity = intensity.reshape(K, tile, ss, tile, ss).mean(axis=(2, 4))
-    return jnp.log(intensity + LOG_EPS)
+    PSF blur and box filter as ``_finish`` (valid part only, the halo supplies the neighbours)."""
+    return _filter_log(intensity, ss, psf_sigma)
 
 
-def render_tiles(arrays, T_W_C, intr, corners, *, height, width, tile, ss=2, psf_sigma=0.0):
+def render_tiles(arrays, T_W_C, intr, corners, *, height, width, tile, ss=2, psf_sigma=0.0, kinds=None):
     """Log intensity (K, tile, tile) float32 of K square image tiles, each seen at its own pose.
 
     T_W_C: (K, 4, 4) camera-to-world poses; corners: (K, 2) int top-left pixel [row, col] of each
     tile; the image is height x width (pixels of a tile beyond it are border-clamped rays, not
     image pixels). Equals the matching pixels of ``render_log_intensity`` (to float rounding):
     each tile's sub-samples are cast with a halo of the PSF radius so the blur sees the same
-    neighbours. K is a dynamic size: pad it to a few bucket sizes to bound recompiles.
+    neighbours. K is a dynamic size: pad it to a few bucket sizes to bound recompiles. kinds: the
+    scene's ``box_kinds`` if the caller has them (saves a device-to-host copy per call).
     """
     halo = psf_halo(ss, psf_sigma)
     T_W_C = jnp.asarray(T_W_C, jnp.float32)
@@ -315,7 +329,8 @@ def render_tiles(arrays, T_W_C, intr, corners, *, height, width, tile, ss=2, psf
     dirs = _tile_rays(T_W_C, jnp.asarray(intr, jnp.float32), corners, height=height, width=width,
                       ss=ss, tile=tile, halo=halo)
     origins = T_W_C[:, :3, 3]
-    t, box = _nearest_hit_tiles(arrays, origins, dirs)
+    kinds = box_kinds(arrays) if kinds is None else kinds
+    t, box = _nearest_hit_tiles_k(arrays, origins, dirs, kinds)
     p_local, half = _hit_local_tiles(arrays, origins, dirs, t, box)
     intensity = shade(arrays, box.reshape(-1), p_local.reshape(-1, 3), half.reshape(-1, 3))
     n = tile * ss + 2 * halo

@@ -82,43 +82,48 @@ def pose_labels(world: World, ts_us: np.ndarray, offsets: np.ndarray) -> tuple[n
 def _render_fn(world: World, config: SimulationConfig, T_off: np.ndarray):
     import jax.numpy as jnp
 
-    from evloc_jax.data.synthetic.render import render_log_intensity, scene_arrays
+    from evloc_jax.data.synthetic.render import box_kinds, render_log_intensity, scene_arrays
 
     arrays = scene_arrays(world.scene)
+    kinds = box_kinds(arrays)
     intr = jnp.asarray(config.intrinsics, jnp.float32)
 
     def render(t_us: int) -> np.ndarray:
         T = world.flight.camera_poses(np.array([t_us * 1e-6]))[0] @ T_off
         L = render_log_intensity(arrays, T, intr, height=config.height, width=config.width,
-                                 ss=config.supersample, psf_sigma=config.psf_sigma_px)
+                                 ss=config.supersample, psf_sigma=config.psf_sigma_px, kinds=kinds)
         return np.asarray(L, np.float64)
 
     return render
 
 
 def _tile_render_fn(world: World, config: SimulationConfig, T_off: np.ndarray):
+    """render(tile_ids (k,), t_us (k,)) -> (k, tile, tile) float32 log intensity of the tiles,
+    each at its own time; calls of at most 64 tiles padded to a multiple of 16 (``chunks``)."""
     import jax.numpy as jnp
 
-    from evloc_jax.data.synthetic.refine import bucket
-    from evloc_jax.data.synthetic.render import render_tiles, scene_arrays
+    from evloc_jax.data.synthetic.refine import chunks
+    from evloc_jax.data.synthetic.render import box_kinds, render_tiles, scene_arrays
 
     arrays = scene_arrays(world.scene)
+    kinds = box_kinds(arrays)
     intr = jnp.asarray(config.intrinsics, jnp.float32)
     tile = config.refine_tile_px
     nx = -(-config.width // tile)
 
     def render(tile_ids: np.ndarray, t_us: np.ndarray) -> np.ndarray:
-        k = tile_ids.size
-        K = bucket(k)
-        ids = np.zeros(K, np.int64)
-        ids[:k] = tile_ids
-        t = np.zeros(K)
-        t[:k] = t_us * 1e-6
-        T = world.flight.camera_poses(t) @ T_off
-        corners = np.stack([ids // nx * tile, ids % nx * tile], axis=1)
-        L = render_tiles(arrays, T, intr, corners, height=config.height, width=config.width,
-                         tile=tile, ss=config.supersample, psf_sigma=config.psf_sigma_px)
-        return np.asarray(L)[:k]
+        T_all = world.flight.camera_poses(np.asarray(t_us) * 1e-6) @ T_off
+        out = []
+        for start, stop, K in chunks(tile_ids.size):
+            k = stop - start
+            ids = np.zeros(K, np.int64)
+            ids[:k] = tile_ids[start:stop]
+            T = np.concatenate([T_all[start:stop], np.repeat(T_all[start:start + 1], K - k, axis=0)])
+            corners = np.stack([ids // nx * tile, ids % nx * tile], axis=1)
+            L = render_tiles(arrays, T, intr, corners, height=config.height, width=config.width,
+                             tile=tile, ss=config.supersample, psf_sigma=config.psf_sigma_px, kinds=kinds)
+            out.append(np.asarray(L)[:k])
+        return np.concatenate(out)
 
     return render
 
