@@ -94,3 +94,29 @@ def test_pixel_filter_equals_blur_then_box_filter():
     want = np.log(blur.reshape(H, ss, W, ss).mean(axis=(1, 3)) + LOG_EPS)
     got = np.asarray(_finish(sub.reshape(-1), height=H, width=W, ss=ss, psf_sigma=sigma))
     np.testing.assert_allclose(got, want, atol=2e-6)
+
+
+def test_hit_face_and_face_coordinates_match_the_hit_point():
+    """``_hit_face_k`` / ``_face_uv`` against the nearest-hit distance: the face's box is the hit
+    box, the hit point (numpy, float64, from t) lies on that face's plane and u, v are its
+    box-frame coordinates."""
+    from evloc_jax.data.synthetic.render import _face_uv_j, _hit_face_k, _nearest_hit, _rays, box_kinds
+
+    world = build_world(CFG, 3)
+    arrays = scene_arrays(world.scene)
+    T = world.flight.camera_poses(np.array([0.05]))[0].astype(np.float32)
+    dirs = _rays(T, np.asarray(CFG.intrinsics, np.float32), 36, 40, 2)
+    o = T[:3, 3]
+    t, box = (np.asarray(a) for a in _nearest_hit(arrays, o, dirs))
+    k = _hit_face_k(arrays, o, dirs, box_kinds(arrays))
+    u, v = (np.asarray(a, np.float64) for a in _face_uv_j(arrays, o, dirs, k))
+    k = np.asarray(k)
+    np.testing.assert_array_equal(k // 6, box)
+    sc = world.scene
+    p = np.einsum("nji,nj->ni", sc.rotation[box], o + t[:, None] * np.asarray(dirs, np.float64) - sc.center[box])
+    axis, sign = (k % 6) // 2, np.where(k % 2 == 1, 1.0, -1.0)
+    n = np.arange(k.size)
+    np.testing.assert_allclose(p[n, axis], sign * sc.half[box, axis], atol=1e-4)
+    np.testing.assert_allclose(u, np.where(axis == 0, p[:, 1], p[:, 0]), atol=1e-4)
+    np.testing.assert_allclose(v, np.where(axis == 2, p[:, 1], p[:, 2]), atol=1e-4)
+    assert np.unique(k).size >= 4  # several faces in view

@@ -108,6 +108,90 @@ def _nearest_hit_body(arrays, origin, dirs, kinds):
     return best_t, best_b
 
 
+def _hit_face_body(arrays, origin, dirs, kinds):
+    """Flat index k = 6 * box + face (N,) int32 of the face that rays from origin (3,) along
+    dirs (N, 3) hit first (faces -x, +x, -y, +y, -z, +z of the box frame).
+
+    The same slab test as ``_nearest_hit_body``, which also keeps the slab axis of the entry
+    (the exit for the room) and on which side of it the ray crosses: the face is that axis (the
+    face whose coordinate ratio |p_i| / h_i is 1; the old test took the largest ratio of the hit
+    point, which differs only within float rounding of a box edge). One output on purpose: XLA's
+    CPU backend computes every output of such a fusion with its own copy of the box loop (t and
+    the box cost 2x the loop, four outputs 4x), so u, v come from ``_face_uv`` afterwards.
+    """
+    R, c, h, inside = arrays["rotation"], arrays["center"], arrays["half"], arrays["inside"]
+    o_l = jnp.einsum("bji,bj->bi", R, origin[None, :] - c)  # (B, 3) = R^T (o - c)
+    d = [dirs[:, 0], dirs[:, 1], dirs[:, 2]]
+    recip = lambda x: 1.0 / jnp.where(jnp.abs(x) < 1e-9, 1e-9, x)
+    inv_world = [recip(x) for x in d]
+    n = dirs.shape[:1]
+    best_t = jnp.full(n, _FAR, jnp.float32)
+    best_k = jnp.zeros(n, jnp.int32)
+    for b in range(c.shape[0]):
+        d_l = []
+        for i in range(3):
+            if kinds[b] == AXIS_ALIGNED or (kinds[b] == YAW and i == 2):
+                dl, inv = d[i], inv_world[i]
+            else:
+                if kinds[b] == YAW:
+                    dl = R[b, 0, i] * d[0] + R[b, 1, i] * d[1]
+                else:
+                    dl = R[b, 0, i] * d[0] + R[b, 1, i] * d[1] + R[b, 2, i] * d[2]  # (R^T d)_i
+                inv = recip(dl)
+            d_l.append(dl)
+            t1 = (-h[b, i] - o_l[b, i]) * inv
+            t2 = (h[b, i] - o_l[b, i]) * inv
+            lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+            if i == 0:
+                t_near, t_far, ax_near, ax_far = lo, hi, 0, 0
+            else:
+                ax_near = jnp.where(lo > t_near, i, ax_near)
+                ax_far = jnp.where(hi < t_far, i, ax_far)
+                t_near, t_far = jnp.maximum(t_near, lo), jnp.minimum(t_far, hi)
+        hit = t_far >= jnp.maximum(t_near, 1e-6)
+        t_b = jnp.where(inside[b], t_far, jnp.where(t_near > 1e-6, t_near, _FAR))  # room: exit
+        t_b = jnp.where(hit, t_b, _FAR)
+        axis = jnp.where(inside[b], ax_far, ax_near)
+        d_ax = jnp.where(axis == 0, d_l[0], jnp.where(axis == 1, d_l[1], d_l[2]))
+        plus = jnp.where(inside[b], d_ax > 0, d_ax < 0)  # exits through / enters from the + side
+        closer = t_b < best_t
+        best_t = jnp.where(closer, t_b, best_t)
+        best_k = jnp.where(closer, 6 * b + 2 * axis + plus.astype(jnp.int32), best_k)
+    return best_k
+
+
+def _face_uv(arrays, origin, dirs, k):
+    """Face coordinates u, v (N,) metres (box frame: u = y on the x faces, else x; v = y on the
+    z faces, else z) where rays from origin (3,) along dirs (N, 3) cross the plane of face k (N,)
+    (``_hit_face_body``): t = (+-h_a - o_a) / d_a on the face's axis a, then o + t d."""
+    R, c, h = arrays["rotation"], arrays["center"], arrays["half"]
+    o_l = jnp.einsum("bji,bj->bi", R, origin[None, :] - c)  # (B, 3)
+    box, face = k // 6, k % 6
+    axis, plus = face // 2, face % 2
+    take = lambda table: jnp.take(table, box, mode="clip")
+    d_l = [sum(take(R[:, j, i]) * dirs[:, j] for j in range(3)) for i in range(3)]
+    o_b = [take(o_l[:, i]) for i in range(3)]
+    pick = lambda xs: jnp.where(axis == 0, xs[0], jnp.where(axis == 1, xs[1], xs[2]))
+    h_a = pick([take(h[:, i]) for i in range(3)])
+    t = (jnp.where(plus == 1, h_a, -h_a) - pick(o_b)) / pick(d_l)
+    x, y, z = (o_b[i] + t * d_l[i] for i in range(3))
+    return jnp.where(axis == 0, y, x), jnp.where(axis == 2, y, z)
+
+
+@partial(jax.jit, static_argnames=("kinds",))
+def _hit_face_k(arrays, origin, dirs, kinds):
+    return _hit_face_body(arrays, origin, dirs, kinds)
+
+
+@partial(jax.jit, static_argnames=("kinds",))
+def _hit_face_tiles_k(arrays, origins, dirs, kinds):
+    return jax.vmap(lambda o, d: _hit_face_body(arrays, o, d, kinds))(origins, dirs)
+
+
+_face_uv_j = jax.jit(_face_uv)
+_face_uv_tiles = jax.jit(jax.vmap(_face_uv, in_axes=(None, 0, 0, 0)))
+
+
 @partial(jax.jit, static_argnames=("kinds",))
 def _nearest_hit_k(arrays, origin, dirs, kinds):
     return _nearest_hit_body(arrays, origin, dirs, kinds)
@@ -118,49 +202,20 @@ def _nearest_hit(arrays, origin, dirs):
     return _nearest_hit_k(arrays, origin, dirs, box_kinds(arrays))
 
 
-@partial(jax.jit, static_argnames=("kinds",))
-def _nearest_hit_tiles_k(arrays, origins, dirs, kinds):
-    return jax.vmap(lambda o, d: _nearest_hit_body(arrays, o, d, kinds))(origins, dirs)
-
-
-def _nearest_hit_tiles(arrays, origins, dirs):
-    """Per-tile origins (K, 3), dirs (K, n, 3) -> t, box (K, n)."""
-    return _nearest_hit_tiles_k(arrays, origins, dirs, box_kinds(arrays))
-
-
-@jax.jit
-def _hit_local(arrays, origin, dirs, t, box):
-    """Hit points in the hit box's frame p_local (N, 3) and that box's half extents (N, 3)."""
-    c, R, h = arrays["center"], arrays["rotation"], arrays["half"]
-    take = lambda table: jnp.take(table, box, mode="clip")  # scalar gathers are fast on CPU
-    rel = [origin[j] + t * dirs[:, j] - take(c[:, j]) for j in range(3)]
-    p_local = jnp.stack([sum(take(R[:, j, i]) * rel[j] for j in range(3)) for i in range(3)], axis=1)
-    return p_local, jnp.stack([take(h[:, i]) for i in range(3)], axis=1)
-
-
-def cast_rays(arrays, origin, dirs, kinds=None):
-    """Nearest hit of rays ``origin + t * dirs`` (origin (3,), dirs (N, 3), world frame).
-
-    Returns t (N,) metres along dirs, box (N,) int32, the hit point in the box's frame p_local
-    (N, 3) and that box's half extents (N, 3). The stages are jitted separately on purpose: fused
-    into one program, XLA's CPU backend recomputes the unrolled box loop for every output.
-    """
-    kinds = box_kinds(arrays) if kinds is None else kinds
-    t, box = _nearest_hit_k(arrays, origin, dirs, kinds)
-    p_local, half = _hit_local(arrays, origin, dirs, t, box)
-    return t, box, p_local, half
-
-
-def _face(p_local, half):
-    """Face index (N,) in 0..5 (-x, +x, -y, +y, -z, +z) and face coordinates u, v (N,) metres."""
-    r = [jnp.abs(p_local[:, i]) / half[:, i] for i in range(3)]
-    axis = jnp.where((r[0] >= r[1]) & (r[0] >= r[2]), 0, jnp.where(r[1] >= r[2], 1, 2))
-    x, y, z = p_local[:, 0], p_local[:, 1], p_local[:, 2]
-    along = jnp.where(axis == 0, x, jnp.where(axis == 1, y, z))
-    face = 2 * axis + (along > 0).astype(axis.dtype)
-    u = jnp.where(axis == 0, y, x)
-    v = jnp.where(axis == 2, y, z)
-    return face, u, v
+def fast_sin(x):
+    """sin(x) of float32 x (any shape, radians): Cody-Waite reduction by 2 pi, folding to
+    [-pi/2, pi/2] and the odd Taylor polynomial to x^11 (abs error < 3e-7 for |x| < 100, about the
+    float32 rounding of such an argument). XLA's CPU ``sin`` is not vectorised: three of them per
+    ray were 20x slower than this and a third of the shading time."""
+    n = jnp.round(x * np.float32(0.5 / np.pi))
+    r = (x - n * np.float32(6.28125)) - n * np.float32(2 * np.pi - 6.28125)  # 6.28125 is exact
+    half_pi = np.float32(0.5 * np.pi)
+    r = jnp.where(r > half_pi, np.float32(np.pi) - r, jnp.where(r < -half_pi, np.float32(-np.pi) - r, r))
+    r2 = r * r
+    p = np.float32(-1 / 39916800)
+    for c in (1 / 362880, -1 / 5040, 1 / 120, -1 / 6, 1.0):
+        p = p * r2 + np.float32(c)
+    return r * p
 
 
 def texture_albedo(params, u, v, cos_sin=None):
@@ -177,12 +232,13 @@ def texture_albedo(params, u, v, cos_sin=None):
     phase = ur / scale + ph * (0.5 / np.pi)  # stripes: sin(2 pi phase) > 0, without the sine
     frac = phase - jnp.floor(phase)
     stripes = (frac > 0) & (frac < 0.5)
-    checkers = (jnp.floor(ur / scale) + jnp.floor(vr / scale)) % 2 == 1
+    cell = jnp.floor(ur / scale) + jnp.floor(vr / scale)  # an integer: parity without a float mod
+    checkers = cell - 2 * jnp.floor(0.5 * cell) == 1
     f = 0.35 / scale
     blob_val = 0.0
     for k in range(N_WAVES):
         kx, ky, kp = params[6 + 3 * k : 9 + 3 * k]
-        blob_val = blob_val + jnp.sin(2 * jnp.pi * f * (kx * u + ky * v) + kp)
+        blob_val = blob_val + fast_sin(2 * jnp.pi * f * (kx * u + ky * v) + kp)
     blobs = blob_val > 0.3
     two_tone = jnp.where(kind == STRIPES, stripes, jnp.where(kind == CHECKERS, checkers, blobs))
     albedo = jnp.where(two_tone, a1, a0)
@@ -194,10 +250,9 @@ def texture_albedo(params, u, v, cos_sin=None):
 
 
 @jax.jit
-def shade(arrays, box, p_local, half):
-    """Linear intensity (N,) in (0, 1] at hit points p_local (N, 3) of boxes ``box`` (N,)."""
-    face, u, v = _face(p_local, half)
-    k = 6 * box + face
+def shade_face(arrays, k, u, v):
+    """Linear intensity (N,) in (0, 1] at face coordinates u, v (N,) metres of faces k (N,) int32
+    (flat index 6 * box + face, as ``_hit_face_body``)."""
     params = [jnp.take(row, k, mode="clip") for row in arrays["texture_t"]]  # fast scalar gathers
     cos_sin = [jnp.take(row, k, mode="clip") for row in arrays["texture_cs"]]
     return texture_albedo(params, u, v, cos_sin) * jnp.take(arrays["lambert"], k, mode="clip")
@@ -268,8 +323,10 @@ def render_log_intensity(arrays, T_W_C, intr, *, height, width, ss=2, psf_sigma=
     """
     T_W_C = jnp.asarray(T_W_C, jnp.float32)
     dirs = _rays(T_W_C, jnp.asarray(intr, jnp.float32), height, width, ss)
-    _, box, p_local, half = cast_rays(arrays, T_W_C[:3, 3], dirs, kinds)
-    intensity = shade(arrays, box, p_local, half)
+    kinds = box_kinds(arrays) if kinds is None else kinds
+    k = _hit_face_k(arrays, T_W_C[:3, 3], dirs, kinds)
+    u, v = _face_uv_j(arrays, T_W_C[:3, 3], dirs, k)
+    intensity = shade_face(arrays, k, u, v)
     return _finish(intensity, height=height, width=width, ss=ss, psf_sigma=float(psf_sigma))
 
 
@@ -303,9 +360,6 @@ def _tile_rays(T_W_C, intr, corners, *, height, width, ss, tile, halo):
     return jnp.stack(d, axis=-1).reshape(corners.shape[0], -1, 3)
 
 
-_hit_local_tiles = jax.jit(jax.vmap(_hit_local, in_axes=(None, 0, 0, 0, 0)))
-
-
 @partial(jax.jit, static_argnames=("tile", "ss", "psf_sigma"))
 def _finish_tiles(intensity, *, tile, ss, psf_sigma):
     """(K, n, n) sub-sample intensities of grown tiles -> (K, tile, tile) log intensity: the same
@@ -330,8 +384,8 @@ def render_tiles(arrays, T_W_C, intr, corners, *, height, width, tile, ss=2, psf
                       ss=ss, tile=tile, halo=halo)
     origins = T_W_C[:, :3, 3]
     kinds = box_kinds(arrays) if kinds is None else kinds
-    t, box = _nearest_hit_tiles_k(arrays, origins, dirs, kinds)
-    p_local, half = _hit_local_tiles(arrays, origins, dirs, t, box)
-    intensity = shade(arrays, box.reshape(-1), p_local.reshape(-1, 3), half.reshape(-1, 3))
+    k = _hit_face_tiles_k(arrays, origins, dirs, kinds)
+    u, v = _face_uv_tiles(arrays, origins, dirs, k)
+    intensity = shade_face(arrays, k.reshape(-1), u.reshape(-1), v.reshape(-1))
     n = tile * ss + 2 * halo
     return _finish_tiles(intensity.reshape(-1, n, n), tile=tile, ss=ss, psf_sigma=float(psf_sigma))
