@@ -60,8 +60,8 @@ def edge_fraction(S, world, cfg, x, y, t, probes):
 def run(S, C, args, cameras):
     cfg = C.SimulationConfig(width=args.width, height=args.height, duration=args.duration, grayscale=False)
     world = S.build_world(cfg, args.seed)
-    warm = C.SimulationConfig(width=args.width, height=args.height, duration=0.1, grayscale=False)
-    S.simulate_camera(world, warm, np.eye(4), np.random.default_rng(0), lambda b, t: None)  # compile
+    warm = C.SimulationConfig(width=args.width, height=args.height, duration=min(0.3, args.duration), grayscale=False)
+    S.simulate_camera(world, warm, np.eye(4), np.random.default_rng(0), lambda b, t: None)  # compile (most sizes)
     rows = []
     for cam, T_off in cameras(world):
         got = []

@@ -189,7 +189,21 @@ def _hit_face_tiles_k(arrays, origins, dirs, kinds):
 
 
 _face_uv_j = jax.jit(_face_uv)
-_face_uv_tiles = jax.jit(jax.vmap(_face_uv, in_axes=(None, 0, 0, 0)))
+
+
+@jax.jit
+def _shade_rays(arrays, origin, dirs, k):
+    """Linear intensity (N,) of rays from origin (3,) along dirs (N, 3) that hit faces k (N,):
+    ``_face_uv`` and ``shade_face`` in one program (4-5 ns per ray less than two)."""
+    u, v = _face_uv(arrays, origin, dirs, k)
+    return shade_face(arrays, k, u, v)
+
+
+@jax.jit
+def _shade_tiles(arrays, origins, dirs, k):
+    """``_shade_rays`` per tile: origins (K, 3), dirs (K, n, 3), k (K, n) -> (K * n,)."""
+    u, v = jax.vmap(_face_uv, in_axes=(None, 0, 0, 0))(arrays, origins, dirs, k)
+    return shade_face(arrays, k.reshape(-1), u.reshape(-1), v.reshape(-1))
 
 
 @partial(jax.jit, static_argnames=("kinds",))
@@ -325,8 +339,7 @@ def render_log_intensity(arrays, T_W_C, intr, *, height, width, ss=2, psf_sigma=
     dirs = _rays(T_W_C, jnp.asarray(intr, jnp.float32), height, width, ss)
     kinds = box_kinds(arrays) if kinds is None else kinds
     k = _hit_face_k(arrays, T_W_C[:3, 3], dirs, kinds)
-    u, v = _face_uv_j(arrays, T_W_C[:3, 3], dirs, k)
-    intensity = shade_face(arrays, k, u, v)
+    intensity = _shade_rays(arrays, T_W_C[:3, 3], dirs, k)
     return _finish(intensity, height=height, width=width, ss=ss, psf_sigma=float(psf_sigma))
 
 
@@ -385,7 +398,6 @@ def render_tiles(arrays, T_W_C, intr, corners, *, height, width, tile, ss=2, psf
     origins = T_W_C[:, :3, 3]
     kinds = box_kinds(arrays) if kinds is None else kinds
     k = _hit_face_tiles_k(arrays, origins, dirs, kinds)
-    u, v = _face_uv_tiles(arrays, origins, dirs, k)
-    intensity = shade_face(arrays, k.reshape(-1), u.reshape(-1), v.reshape(-1))
+    intensity = _shade_tiles(arrays, origins, dirs, k)
     n = tile * ss + 2 * halo
     return _finish_tiles(intensity.reshape(-1, n, n), tile=tile, ss=ss, psf_sigma=float(psf_sigma))
