@@ -76,6 +76,18 @@ def run(S, C, args, cameras):
     return rows
 
 
+def run_sequence(pkg_simulate, C, args, tmp: Path, tag: str):
+    """Wall and CPU seconds of one ``simulate_sequence`` with the default config (both cameras,
+    map, grayscale) at the given size and duration, compile included."""
+    cfg = C.SimulationConfig(width=args.width, height=args.height, duration=args.duration)
+    report: dict = {}
+    c0, w0 = time.process_time(), time.perf_counter()
+    pkg_simulate.simulate_sequence(tmp / tag, "m", cfg, seed=args.seed, report=report)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    return dict(cpu=cpu, wall=wall, events=sum(r["events"] for r in report.values()),
+                tiles=sum(r["tile_renders"] for r in report.values()))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ref", default="main", help="git ref of the baseline")
@@ -85,7 +97,27 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--left-only", action="store_true")
     ap.add_argument("--skip-baseline", action="store_true")
+    ap.add_argument("--sequence", action="store_true",
+                    help="time whole simulate_sequence runs (default config, compile included) instead")
     args = ap.parse_args(argv)
+
+    if args.sequence:
+        from evloc_jax.data.synthetic import config as C_new, simulate as S_new
+
+        res = {}
+        with tempfile.TemporaryDirectory() as tmp:
+            if not args.skip_baseline:
+                S_old, C_old = load_ref(args.ref, Path(tmp))
+                res[args.ref] = run_sequence(S_old, C_old, args, Path(tmp), "old")
+            res["new"] = run_sequence(S_new, C_new, args, Path(tmp), "new")
+        print(f"\nsimulate_sequence {args.width} x {args.height}, {args.duration} s, default config, seed {args.seed}")
+        for k, r in res.items():
+            print(f"{k:8s} cpu {r['cpu']:7.1f} s  wall {r['wall']:7.1f} s  events {r['events']}  tiles {r['tiles']}")
+        if len(res) == 2:
+            a, b = res[args.ref], res["new"]
+            print(f"ratio: cpu {a['cpu'] / b['cpu']:.2f}x, wall {a['wall'] / b['wall']:.2f}x, events new/old "
+                  f"{b['events'] / a['events']:.4f}")
+        return 0
 
     from evloc_jax.data.synthetic import config as C_new, simulate as S_new
 

@@ -120,3 +120,38 @@ def test_hit_face_and_face_coordinates_match_the_hit_point():
     np.testing.assert_allclose(u, np.where(axis == 0, p[:, 1], p[:, 0]), atol=1e-4)
     np.testing.assert_allclose(v, np.where(axis == 2, p[:, 1], p[:, 2]), atol=1e-4)
     assert np.unique(k).size >= 4  # several faces in view
+
+
+def test_cameras_in_threads_give_the_sequential_events():
+    """``simulate_cameras`` (one thread per camera) hands each sink exactly the batches that the
+    camera gives when simulated alone, and re-raises a camera's error."""
+    import pytest
+
+    from evloc_jax.data.synthetic.simulate import simulate_cameras
+
+    cfg = dataclasses.replace(CFG, duration=0.1, right_camera=True)
+    world = build_world(cfg, 3)
+    cams = [(np.eye(4), 5), (world.T_Cl_Cr, 6)]
+    alone = []
+    for T_off, seed in cams:
+        got = []
+        simulate_camera(world, cfg, T_off, np.random.default_rng(seed), lambda b, t: got.append((t, b)))
+        alone.append(got)
+    both = [[], []]
+    ds = []
+    stats = simulate_cameras(world, cfg, [(T, np.random.default_rng(s)) for T, s in cams],
+                             [lambda b, t, i=i: both[i].append((t, b)) for i in range(2)], ds.append)
+    assert len(stats) == 2 and stats[0]["renders"] > 1
+    assert abs(sum(ds) - 2 * cfg.duration) < 1e-9
+    for got, want in zip(both, alone):
+        assert [t for t, _ in got] == [t for t, _ in want]
+        for (_, a), (_, b) in zip(got, want):
+            for key in "xytp":
+                np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+
+    def bad_sink(b, t):
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        simulate_cameras(world, cfg, [(T, np.random.default_rng(s)) for T, s in cams],
+                         [bad_sink, lambda b, t: None])

@@ -233,6 +233,74 @@ def simulate_camera_frames(world: World, config: SimulationConfig, T_off: np.nda
             "floor_intervals": n_floor, "max_log_change": max_change}
 
 
+def simulate_cameras(world: World, config: SimulationConfig, cams: list, sinks: list[Callable],
+                     progress: Callable[[float], None] | None = None) -> list[dict]:
+    """Simulate several cameras (cams: [(T_off, rng)]) at once, one thread each, and feed each
+    camera's batches to its sink ``sinks[i](batch, t_us)`` on the calling thread in an order that
+    does not depend on thread timing: the pending batch with the smallest end time goes first
+    (ties: the lower camera index). So the same seed still writes byte-identical files, while the
+    cameras share the machine's cores (the ray caster releases the GIL). Returns each camera's
+    render statistics (``simulate_camera``); an exception in a camera is raised here."""
+    import queue
+    import threading
+
+    if len(cams) == 1:
+        return [simulate_camera(world, config, cams[0][0], cams[0][1], sinks[0], progress)]
+    stop = threading.Event()
+    queues = [queue.Queue(maxsize=4) for _ in cams]
+
+    def work(i: int) -> None:
+        def put(item):
+            while not stop.is_set():
+                try:
+                    queues[i].put(item, timeout=0.1)
+                    return
+                except queue.Full:
+                    pass
+            raise RuntimeError("simulation cancelled")
+
+        try:
+            T_off, rng = cams[i]
+            stats = simulate_camera(world, config, T_off, rng, lambda b, t: put(("batch", b, t)))
+            put(("done", stats, None))
+        except BaseException as e:  # handed to the caller
+            if not stop.is_set():
+                put(("error", e, None))
+
+    threads = [threading.Thread(target=work, args=(i,), daemon=True) for i in range(len(cams))]
+    for th in threads:
+        th.start()
+    head: list = [None] * len(cams)
+    stats: list = [None] * len(cams)
+    last_t = [0] * len(cams)
+    try:
+        while any(st is None for st in stats):
+            for i, q in enumerate(queues):
+                while head[i] is None and stats[i] is None:
+                    kind, a, b = q.get()
+                    if kind == "error":
+                        raise a
+                    if kind == "done":
+                        stats[i] = a
+                    else:
+                        head[i] = (a, b)
+            ready = [i for i in range(len(cams)) if head[i] is not None]
+            if not ready:
+                continue
+            i = min(ready, key=lambda j: (head[j][1], j))
+            batch, t_us = head[i]
+            head[i] = None
+            sinks[i](batch, t_us)
+            if progress is not None:
+                progress((t_us - last_t[i]) * 1e-6)
+            last_t[i] = t_us
+    finally:
+        stop.set()
+        for th in threads:
+            th.join()
+    return stats
+
+
 def _check_name(name: str) -> None:
     if not re.fullmatch(r"[A-Za-z0-9_.\-]+", name or "") or name.startswith("."):
         raise ValueError(f"sequence name {name!r} is not a plain file name; use letters, digits, _ - .")
@@ -279,11 +347,12 @@ def _write_all(world: World, config: SimulationConfig, seed: int, paths: Sequenc
         cams = [("left", np.eye(4), rng_left)]
         if config.right_camera:
             cams.append(("right", world.T_Cl_Cr, rng_right))
+        groups = [f.create_group(f"prophesee/{cam_name}") for cam_name, _, _ in cams]
+        writers = [writer.EventWriter(grp, end, extra_queries=ts) for grp in groups]
+        all_stats = simulate_cameras(world, config, [(T_off, rng) for _, T_off, rng in cams],
+                                     [ew.append for ew in writers], progress)
         ts_map = None
-        for cam_name, T_off, rng in cams:
-            grp = f.create_group(f"prophesee/{cam_name}")
-            ew = writer.EventWriter(grp, end, extra_queries=ts)
-            stats = simulate_camera(world, config, T_off, rng, ew.append, progress)
+        for (cam_name, T_off, _), grp, ew, stats in zip(cams, groups, writers, all_stats):
             idx = ew.finish()
             report[cam_name] = dict(stats, events=ew.n)
             if cam_name == "left":
