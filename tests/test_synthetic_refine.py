@@ -108,7 +108,7 @@ def test_hit_face_and_face_coordinates_match_the_hit_point():
     dirs = _rays(T, np.asarray(CFG.intrinsics, np.float32), 36, 40, 2)
     o = T[:3, 3]
     t, box = (np.asarray(a) for a in _nearest_hit(arrays, o, dirs))
-    k = _hit_face_k(arrays, o, dirs, box_kinds(arrays))
+    k = _hit_face_k(arrays, T, dirs, box_kinds(arrays))
     u, v = (np.asarray(a, np.float64) for a in _face_uv_j(arrays, o, dirs, k))
     k = np.asarray(k)
     np.testing.assert_array_equal(k // 6, box)

@@ -12,6 +12,7 @@ so faces of different orientation differ in brightness (edges at box corners too
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import jax
@@ -197,31 +198,36 @@ def _face_uv(arrays, origin, dirs, k):
 
 
 @partial(jax.jit, **_HIT_JIT)
-def _hit_face_k(arrays, origin, dirs, kinds):
-    return _hit_face_body(arrays, origin, dirs, kinds)
+def _hit_face_k(arrays, T_W_C, dirs, kinds):
+    """``_hit_face_body`` from the camera at T_W_C (4, 4) (the slicing inside the program: an
+    op-by-op slice outside costs a dispatch)."""
+    return _hit_face_body(arrays, T_W_C[:3, 3], dirs, kinds)
 
 
 @partial(jax.jit, **_HIT_JIT)
-def _hit_face_tiles_k(arrays, origins, dirs, kinds):
-    return jax.vmap(lambda o, d: _hit_face_body(arrays, o, d, kinds))(origins, dirs)
+def _hit_face_tiles_k(arrays, T_W_C, dirs, kinds):
+    """``_hit_face_body`` per tile: poses T_W_C (K, 4, 4), dirs (K, n, 3) -> k (K, n)."""
+    return jax.vmap(lambda o, d: _hit_face_body(arrays, o, d, kinds))(T_W_C[:, :3, 3], dirs)
 
 
 _face_uv_j = jax.jit(_face_uv)
 
 
 @jax.jit
-def _shade_rays(arrays, origin, dirs, k):
-    """Linear intensity (N,) of rays from origin (3,) along dirs (N, 3) that hit faces k (N,):
-    ``_face_uv`` and ``shade_face`` in one program (4-5 ns per ray less than two)."""
-    u, v = _face_uv(arrays, origin, dirs, k)
+def _shade_rays(arrays, T_W_C, dirs, k):
+    """Linear intensity (N,) of rays from the camera at T_W_C (4, 4) along dirs (N, 3) that hit
+    faces k (N,): ``_face_uv`` and ``shade_face`` in one program (4-5 ns per ray less than two)."""
+    u, v = _face_uv(arrays, T_W_C[:3, 3], dirs, k)
     return shade_face(arrays, k, u, v)
 
 
 @jax.jit
-def _shade_tiles(arrays, origins, dirs, k):
-    """``_shade_rays`` per tile: origins (K, 3), dirs (K, n, 3), k (K, n) -> (K * n,)."""
-    u, v = jax.vmap(_face_uv, in_axes=(None, 0, 0, 0))(arrays, origins, dirs, k)
-    return shade_face(arrays, k.reshape(-1), u.reshape(-1), v.reshape(-1))
+def _shade_tiles(arrays, T_W_C, dirs, k):
+    """``_shade_rays`` per tile: poses T_W_C (K, 4, 4), dirs (K, n*n, 3), k (K, n*n) -> the
+    linear intensity (K, n, n) of the grown tiles."""
+    u, v = jax.vmap(_face_uv, in_axes=(None, 0, 0, 0))(arrays, T_W_C[:, :3, 3], dirs, k)
+    side = math.isqrt(dirs.shape[1])
+    return shade_face(arrays, k.reshape(-1), u.reshape(-1), v.reshape(-1)).reshape(-1, side, side)
 
 
 @partial(jax.jit, **_HIT_JIT)
@@ -356,8 +362,8 @@ def render_log_intensity(arrays, T_W_C, intr, *, height, width, ss=2, psf_sigma=
     T_W_C = jnp.asarray(T_W_C, jnp.float32)
     dirs = _rays(T_W_C, jnp.asarray(intr, jnp.float32), height, width, ss)
     kinds = box_kinds(arrays) if kinds is None else kinds
-    k = _hit_face_k(arrays, T_W_C[:3, 3], dirs, kinds)
-    intensity = _shade_rays(arrays, T_W_C[:3, 3], dirs, k)
+    k = _hit_face_k(arrays, T_W_C, dirs, kinds)
+    intensity = _shade_rays(arrays, T_W_C, dirs, k)
     return _finish(intensity, height=height, width=width, ss=ss, psf_sigma=float(psf_sigma))
 
 
@@ -413,9 +419,7 @@ def render_tiles(arrays, T_W_C, intr, corners, *, height, width, tile, ss=2, psf
     corners = jnp.asarray(corners, jnp.int32)
     dirs = _tile_rays(T_W_C, jnp.asarray(intr, jnp.float32), corners, height=height, width=width,
                       ss=ss, tile=tile, halo=halo)
-    origins = T_W_C[:, :3, 3]
     kinds = box_kinds(arrays) if kinds is None else kinds
-    k = _hit_face_tiles_k(arrays, origins, dirs, kinds)
-    intensity = _shade_tiles(arrays, origins, dirs, k)
-    n = tile * ss + 2 * halo
-    return _finish_tiles(intensity.reshape(-1, n, n), tile=tile, ss=ss, psf_sigma=float(psf_sigma))
+    k = _hit_face_tiles_k(arrays, T_W_C, dirs, kinds)
+    intensity = _shade_tiles(arrays, T_W_C, dirs, k)
+    return _finish_tiles(intensity, tile=tile, ss=ss, psf_sigma=float(psf_sigma))
