@@ -47,6 +47,7 @@ class EventCamera:
         lo = 0.25 * contrast
         self.c_pos = np.maximum(rng.normal(contrast, contrast_sigma, (height, width)), lo)
         self.c_neg = np.maximum(rng.normal(contrast, contrast_sigma, (height, width)), lo)
+        self.c_min = (1.0 - 1e-9) * min(self.c_pos.min(), self.c_neg.min())  # crossings prefilter
         self.refractory = float(refractory_us)
         self.noise_rate = float(noise_rate_hz)
         n_hot = min(int(hot_pixels), height * width)
@@ -74,11 +75,19 @@ class EventCamera:
         whose log intensity goes linearly from L0 to L1 (n,) over (t0, t1] (scalars or (n,) us),
         updating their reference and refractory state; times are float us, unsorted."""
         pix = np.asarray(pix, np.int64)
+        L1 = np.asarray(L1, np.float64)
+        # Only a pixel whose L1 is at least one threshold from its reference changes any state;
+        # |L1 - ref| >= the smallest threshold of the camera is a cheap superset of those.
+        cand = np.flatnonzero(np.abs(L1 - self.ref.ravel()[pix]) >= self.c_min)
+        if cand.size == 0:
+            return
+        pix, L1 = pix[cand], L1[cand]
         ref = self.ref.ravel()[pix]
         L0 = np.asarray(L0, np.float64)
-        L1 = np.asarray(L1, np.float64)
-        t0 = np.broadcast_to(np.asarray(t0_us, np.float64), pix.shape)
-        span = np.broadcast_to(np.asarray(t1_us, np.float64), pix.shape) - t0
+        L0 = L0[cand] if L0.ndim else np.broadcast_to(L0, pix.shape)
+        sub = lambda a: a[cand] if a.ndim else np.broadcast_to(a, pix.shape)
+        t0 = sub(np.asarray(t0_us, np.float64))
+        span = sub(np.asarray(t1_us, np.float64)) - t0
         c_pos, c_neg = self.c_pos.ravel()[pix], self.c_neg.ravel()[pix]
         dl = L1 - L0
         n_pos = np.where(L1 > ref, np.floor((L1 - ref) / c_pos), 0).astype(np.int64)
