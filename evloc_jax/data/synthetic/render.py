@@ -38,11 +38,7 @@ def scene_arrays(scene: Scene) -> dict[str, jnp.ndarray]:
         "half": jnp.asarray(scene.half, jnp.float32),
         "inside": jnp.asarray(scene.inside),
         # per (box, face) tables, flat index 6 * box + face, one row per parameter
-        "texture_t": jnp.asarray(scene.texture.reshape(-1, scene.texture.shape[-1]).T, jnp.float32),
-        "lambert": jnp.asarray(face_lambert(scene), jnp.float32),
-        # cos / sin of each face texture's angle (param 4), so no ray evaluates them
-        "texture_cs": jnp.asarray(np.stack([np.cos(scene.texture[..., 4].reshape(-1)),
-                                            np.sin(scene.texture[..., 4].reshape(-1))]), jnp.float32),
+        "shade_t": jnp.asarray(shade_table(scene)),
         "face_plane": jnp.asarray(face_planes(scene), jnp.float32),
     }
 
@@ -61,6 +57,33 @@ def face_planes(scene: Scene) -> np.ndarray:
             e_u = R[:, 1] if a == 0 else R[:, 0]
             e_v = R[:, 1] if a == 2 else R[:, 2]
             out[:, 6 * b + f] = np.r_[R[:, a], R[:, a] @ c + sign * h[a], e_u, e_u @ c, e_v, e_v @ c]
+    return out
+
+
+SHADE_ROWS = 7 + 5 * N_RECTS  # rows of ``shade_table``
+
+
+def shade_table(scene: Scene) -> np.ndarray:
+    """(SHADE_ROWS, 6 B) float32 per-face shading table, flat index 6 * box + face, rows: kind,
+    a0 * lambert, a1 * lambert, scale, cos(angle), sin(angle), phase, then 5 N_RECTS shared slots:
+    the poster rectangles (centre u, v, half sizes, albedo * lambert) of a POSTERS face, the
+    N_WAVES x 3 blob waves of any other face (one face uses one or the other; ``texture_albedo``
+    computes both for every ray and keeps the face's own). Folding the Lambert factor into the
+    albedos (float32 products, as the ray would compute them) and sharing the slots takes 27
+    gathers per ray instead of 38."""
+    tex = scene.texture.reshape(-1, scene.texture.shape[-1])
+    lam = face_lambert(scene).astype(np.float32)
+    f32 = lambda x: np.asarray(x, np.float32)
+    out = np.zeros((SHADE_ROWS, tex.shape[0]), np.float32)
+    out[0] = f32(tex[:, 0])
+    out[1], out[2] = f32(tex[:, 1]) * lam, f32(tex[:, 2]) * lam
+    out[3], out[4], out[5], out[6] = f32(tex[:, 3]), np.cos(tex[:, 4]), np.sin(tex[:, 4]), f32(tex[:, 5])
+    rects = f32(tex[:, 6 + 3 * N_WAVES:]).reshape(-1, N_RECTS, 5)
+    rects[:, :, 4] *= lam[:, None]
+    waves = np.zeros((tex.shape[0], 5 * N_RECTS), np.float32)
+    waves[:, :3 * N_WAVES] = tex[:, 6:6 + 3 * N_WAVES]
+    poster = tex[:, 0] == POSTERS
+    out[7:] = np.where(poster[:, None], rects.reshape(-1, 5 * N_RECTS), waves).T
     return out
 
 
@@ -256,16 +279,16 @@ def fast_sin(x):
     return r * p
 
 
-def texture_albedo(params, u, v, cos_sin=None):
-    """Albedo (N,) of face textures at face coordinates u, v (N,) metres.
+def texture_albedo(params, u, v):
+    """Shaded albedo (N,) of face textures at face coordinates u, v (N,) metres.
 
-    params: sequence of N_PARAMS arrays (N,), the texture parameters of each ray's face (see
+    params: SHADE_ROWS arrays (N,), each ray's face's column of ``shade_table`` (see
     ``scene._texture``): two-tone stripes, checkers or blobs (level set of a sum of sinusoids)
-    between albedos a0 and a1, or posters (rectangles of their own albedo on a0). cos_sin: the
-    (cos, sin) of the angle param per ray, if precomputed (else evaluated here).
+    between albedos a0 and a1, or posters (rectangles of their own albedo on a0); albedos carry
+    the face's Lambert factor.
     """
-    kind, a0, a1, scale, ang, ph = params[:6]
-    cu, su = (jnp.cos(ang), jnp.sin(ang)) if cos_sin is None else cos_sin
+    kind, a0, a1, scale, cu, su, ph = params[:7]
+    slots = params[7:]
     ur, vr = u * cu + v * su, -u * su + v * cu
     phase = ur / scale + ph * (0.5 / np.pi)  # stripes: sin(2 pi phase) > 0, without the sine
     frac = phase - jnp.floor(phase)
@@ -275,14 +298,14 @@ def texture_albedo(params, u, v, cos_sin=None):
     f = 0.35 / scale
     blob_val = 0.0
     for k in range(N_WAVES):
-        kx, ky, kp = params[6 + 3 * k : 9 + 3 * k]
+        kx, ky, kp = slots[3 * k : 3 * k + 3]
         blob_val = blob_val + fast_sin(2 * jnp.pi * f * (kx * u + ky * v) + kp)
     blobs = blob_val > 0.3
     two_tone = jnp.where(kind == STRIPES, stripes, jnp.where(kind == CHECKERS, checkers, blobs))
     albedo = jnp.where(two_tone, a1, a0)
     poster = a0
     for k in range(N_RECTS):  # later rectangles cover earlier ones
-        cu_, cv_, hu, hv, alb = params[6 + 3 * N_WAVES + 5 * k : 11 + 3 * N_WAVES + 5 * k]
+        cu_, cv_, hu, hv, alb = slots[5 * k : 5 * k + 5]
         poster = jnp.where((jnp.abs(u - cu_) < hu) & (jnp.abs(v - cv_) < hv), alb, poster)
     return jnp.where(kind == POSTERS, poster, albedo)
 
@@ -291,9 +314,7 @@ def texture_albedo(params, u, v, cos_sin=None):
 def shade_face(arrays, k, u, v):
     """Linear intensity (N,) in (0, 1] at face coordinates u, v (N,) metres of faces k (N,) int32
     (flat index 6 * box + face, as ``_hit_face_body``)."""
-    params = [jnp.take(row, k, mode="clip") for row in arrays["texture_t"]]  # fast scalar gathers
-    cos_sin = [jnp.take(row, k, mode="clip") for row in arrays["texture_cs"]]
-    return texture_albedo(params, u, v, cos_sin) * jnp.take(arrays["lambert"], k, mode="clip")
+    return texture_albedo([jnp.take(row, k, mode="clip") for row in arrays["shade_t"]], u, v)  # scalar gathers
 
 
 @partial(jax.jit, static_argnames=("height", "width", "ss"))
