@@ -74,3 +74,84 @@ def test_events_match_a_brute_force_fine_step_render():
     key_a, key_b = (ya * 48 + xa) * 2 + pa, (yb * 48 + xb) * 2 + pb
     near = [np.abs(ta[key_a == k] - t).min(initial=10**9) for k, t in zip(key_b, tb)]
     assert np.mean(np.array(near) <= 500) >= 0.9, np.percentile(near, [50, 90])
+
+
+def test_pixel_filter_equals_blur_then_box_filter():
+    """``_finish`` applies PSF and box filter as one strided filter: compare with a plain numpy
+    Gaussian blur of the sub-samples (edge replicated, radius ceil(3 sigma)), then the ss x ss mean."""
+    from evloc_jax.data.synthetic.render import LOG_EPS, _finish
+
+    rng = np.random.default_rng(0)
+    H, W, ss, sigma = 7, 9, 2, 1.0
+    sub = rng.uniform(0.05, 1.0, (H * ss, W * ss)).astype(np.float32)
+    s = sigma * ss
+    r = int(np.ceil(3 * s))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / s) ** 2)
+    k /= k.sum()
+    pad = np.pad(sub.astype(np.float64), r, mode="edge")
+    rows = np.stack([np.convolve(row, k, mode="valid") for row in pad])
+    blur = np.stack([np.convolve(col, k, mode="valid") for col in rows.T]).T
+    want = np.log(blur.reshape(H, ss, W, ss).mean(axis=(1, 3)) + LOG_EPS)
+    got = np.asarray(_finish(sub.reshape(-1), height=H, width=W, ss=ss, psf_sigma=sigma))
+    np.testing.assert_allclose(got, want, atol=2e-6)
+
+
+def test_hit_face_and_face_coordinates_match_the_hit_point():
+    """``_hit_face_k`` / ``_face_uv`` against the nearest-hit distance: the face's box is the hit
+    box, the hit point (numpy, float64, from t) lies on that face's plane and u, v are its
+    box-frame coordinates."""
+    from evloc_jax.data.synthetic.render import _face_uv_j, _hit_face_k, _nearest_hit, _rays, box_kinds
+
+    world = build_world(CFG, 3)
+    arrays = scene_arrays(world.scene)
+    T = world.flight.camera_poses(np.array([0.05]))[0].astype(np.float32)
+    dirs = _rays(T, np.asarray(CFG.intrinsics, np.float32), 36, 40, 2)
+    o = T[:3, 3]
+    t, box = (np.asarray(a) for a in _nearest_hit(arrays, o, dirs))
+    k = _hit_face_k(arrays, T, dirs, box_kinds(arrays))
+    u, v = (np.asarray(a, np.float64) for a in _face_uv_j(arrays, o, dirs, k))
+    k = np.asarray(k)
+    np.testing.assert_array_equal(k // 6, box)
+    sc = world.scene
+    p = np.einsum("nji,nj->ni", sc.rotation[box], o + t[:, None] * np.asarray(dirs, np.float64) - sc.center[box])
+    axis, sign = (k % 6) // 2, np.where(k % 2 == 1, 1.0, -1.0)
+    n = np.arange(k.size)
+    np.testing.assert_allclose(p[n, axis], sign * sc.half[box, axis], atol=1e-4)
+    np.testing.assert_allclose(u, np.where(axis == 0, p[:, 1], p[:, 0]), atol=1e-4)
+    np.testing.assert_allclose(v, np.where(axis == 2, p[:, 1], p[:, 2]), atol=1e-4)
+    assert np.unique(k).size >= 4  # several faces in view
+
+
+def test_cameras_in_threads_give_the_sequential_events():
+    """``simulate_cameras`` (one thread per camera) hands each sink exactly the batches that the
+    camera gives when simulated alone, and re-raises a camera's error."""
+    import pytest
+
+    from evloc_jax.data.synthetic.simulate import simulate_cameras
+
+    cfg = dataclasses.replace(CFG, duration=0.1, right_camera=True)
+    world = build_world(cfg, 3)
+    cams = [(np.eye(4), 5), (world.T_Cl_Cr, 6)]
+    alone = []
+    for T_off, seed in cams:
+        got = []
+        simulate_camera(world, cfg, T_off, np.random.default_rng(seed), lambda b, t: got.append((t, b)))
+        alone.append(got)
+    both = [[], []]
+    ds = []
+    stats = simulate_cameras(world, cfg, [(T, np.random.default_rng(s)) for T, s in cams],
+                             [lambda b, t, i=i: both[i].append((t, b)) for i in range(2)], ds.append)
+    assert len(stats) == 2 and stats[0]["renders"] > 1
+    assert abs(sum(ds) - 2 * cfg.duration) < 1e-9
+    for got, want in zip(both, alone):
+        assert [t for t, _ in got] == [t for t, _ in want]
+        for (_, a), (_, b) in zip(got, want):
+            for key in "xytp":
+                np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+
+    def bad_sink(b, t):
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        simulate_cameras(world, cfg, [(T, np.random.default_rng(s)) for T, s in cams],
+                         [bad_sink, lambda b, t: None])
