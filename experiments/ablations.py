@@ -3,8 +3,8 @@
     python experiments/ablations.py --data /work/synthdata/seq [--cache DIR] [--rows tsts,ts,...]
 
 Rows (every row: configs/synthetic_small.toml with a reduced budget, seed 0):
-  tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels, from scratch: the six
-                        training scenes synth_train_0..5, 3 epochs (675 steps of batch 4)
+  tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels, from scratch: training
+                        scenes synth_train_0..9, 1 epoch (292 steps of batch 4)
   bias_off              fine-tuning of the main TS run (``--bias-init``, default
                         runs/synthetic_small: configs/synthetic_small.toml's full training) on
                         synth_biased_0/1 (the scenes and events of synth_train_0/1, labels offset
@@ -34,9 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
-CLEAN = str([f"synth_train_{k}" for k in range(6)])
+CLEAN = str([f"synth_train_{k}" for k in range(10)])
 BIASED = "['synth_biased_0', 'synth_biased_1']"
-CLEAN_BUDGET = [f"data.train_sequences={CLEAN}", "train.epochs=3"]
+CLEAN_BUDGET = [f"data.train_sequences={CLEAN}", "train.epochs=1"]
 # fine-tuning of the main run (--bias-init) on the biased labels, lr 1e-4 one-cycle
 BIASED_BUDGET = [f"data.train_sequences={BIASED}", "data.representation='ts'", "train.epochs=3",
                  "train.lr=1e-4"]

@@ -3,7 +3,7 @@
     python experiments/synthetic_data.py --out /work/synthdata/seq [--only train,test,biased]
 
 Every sequence is written once (an existing one is kept). Scenes come from the simulator's seed:
-training seeds 0..5, held-out test seeds 100, 101 (different rooms, objects, textures and
+training seeds 0..59 (0..5: 4 s, 6..59: 2 s), held-out test seeds 100, 101 (different rooms, objects, textures and
 flights), and the biased-label training sequences reuse seeds 0, 1 with a random label offset per
 pose (up to 1 deg / 5 cm: the simulator's ground-truth offset knob), so their events are those of
 train_0/1 and only the labels differ.
@@ -28,11 +28,14 @@ BIAS = dict(gt_offset_deg=1.0, gt_offset_m=0.05)
 # name -> (seed, duration s, right camera, extra SimulationConfig fields)
 SEQUENCES = {
     **{f"synth_train_{k}": (k, 4.0, True, {}) for k in range(6)},
+    **{f"synth_train_{k}": (k, 2.0, True, {}) for k in range(6, 60)},
     **{f"synth_test_{k}": (100 + k, 3.0, False, {}) for k in range(2)},
+    "synth_val_0": (60, 3.0, False, {}),
     **{f"synth_biased_{k}": (k, 4.0, True, BIAS) for k in range(2)},
 }
-GROUPS = {"train": [f"synth_train_{k}" for k in range(6)],
+GROUPS = {"train": [f"synth_train_{k}" for k in range(60)],
           "test": [f"synth_test_{k}" for k in range(2)],
+          "val": ["synth_val_0"],
           "biased": [f"synth_biased_{k}" for k in range(2)]}
 
 
@@ -59,7 +62,8 @@ def simulate(out: str, names) -> None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="/work/synthdata/seq", help="folder of the sequences")
-    p.add_argument("--only", default="test,train,biased", help="groups: train, test, biased")
+    p.add_argument("--only", default="test,val,train,biased",
+                   help="groups: train, test, val, biased")
     a = p.parse_args()
     names = [n for g in a.only.split(",") for n in GROUPS[g.strip()]]
     simulate(a.out, names)
