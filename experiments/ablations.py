@@ -9,12 +9,12 @@ Rows (every row: configs/synthetic_small.toml with a reduced budget, seed 0):
                         runs/synthetic_small: configs/synthetic_small.toml's full training) on
                         synth_biased_0/1 (the scenes and events of synth_train_0/1, labels offset
                         by up to 1 deg / 5 cm per pose: the simulator's ground-truth offset knob),
-                        no OAM, 3 epochs (222 steps), lr 1e-4
+                        no OAM, 2 epochs (148 steps), lr 1e-4
   bias_oam_stop         the same with the OAM (its head freshly initialised, the rest from the
                         main run), train.oam_gradient = "stop" (release)
   bias_oam_through      the same with the OAM, train.oam_gradient = "through"
-The one-cycle schedule spans the row's epochs + 100 steps (the release's length), so the lr ends
-near 20 % of its peak; no validation. Then the evaluation of experiments/synthetic_benchmark.py on
+The one-cycle schedule spans the row's epochs + 100 steps (the release's length), so the lr ends at
+30-45 % of its peak; no validation. Then the evaluation of experiments/synthetic_benchmark.py on
 both held-out scenes (exact labels). ``--max-steps`` caps every row (smoke tests).
 Each row is trained with ``evloc train`` into ``--runs/<row>``; a finished row's result is kept in
 ``<runs>/<row>/result.json`` and not redone. The table is printed and written to
@@ -38,7 +38,7 @@ CLEAN = str([f"synth_train_{k}" for k in range(10)])
 BIASED = "['synth_biased_0', 'synth_biased_1']"
 CLEAN_BUDGET = [f"data.train_sequences={CLEAN}", "train.epochs=1"]
 # fine-tuning of the main run (--bias-init) on the biased labels, lr 1e-4 one-cycle
-BIASED_BUDGET = [f"data.train_sequences={BIASED}", "data.representation='ts'", "train.epochs=3",
+BIASED_BUDGET = [f"data.train_sequences={BIASED}", "data.representation='ts'", "train.epochs=2",
                  "train.lr=1e-4"]
 ROWS = {
     "tsts": ("TSTS", CLEAN_BUDGET + ["data.representation='tsts'"]),

@@ -3,6 +3,7 @@
     python experiments/bench_model.py            # 600 x 960 and 256 x 320
     python experiments/bench_model.py --small    # 256 x 320 only (CPU-friendly)
     python experiments/bench_model.py --oam --remat --repeats 5
+    python experiments/bench_model.py --sizes 600x960 --train-batch 1 --remat   # fits 24 GB
 
 Forward: test mode (batch 1, 24 iterations). Training step: batch 2, 12 iterations, RAFT sequence
 loss (gamma 0.8) against a random target on a random mask, gradients, AdamW (lr 4e-5, wd 1e-4,
@@ -79,7 +80,7 @@ def bench(size, args):
     rows.append((f"{h}x{w}", f"forward b1 it{args.test_iters}", n_params, c, m))
     _print_row(rows[-1])
 
-    b = 2
+    b = args.train_batch
     d2 = jnp.asarray(rng.uniform(size=(b, h, w, 1)), jnp.float32)
     e2 = jnp.asarray(rng.uniform(size=(b, h, w, cfg.event_channels)), jnp.float32)
     target = jnp.asarray(rng.normal(0, 5, size=(b, h, w, 2)), jnp.float32)
@@ -121,10 +122,14 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=5, help="timed runs after compilation")
     p.add_argument("--test-iters", type=int, default=24)
     p.add_argument("--train-iters", type=int, default=12)
+    p.add_argument("--train-batch", type=int, default=2)
+    p.add_argument("--sizes", default=None, help="e.g. 600x960,256x320 (default: both, --small: 256x320)")
     args = p.parse_args(argv)
     import jax
 
     sizes = [(256, 320)] if args.small else [(600, 960), (256, 320)]
+    if args.sizes:
+        sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__},"
           f" oam={args.oam}, remat={args.remat}, repeats={args.repeats}")
     print("| size | mode | params | compile s | median step s |")
