@@ -77,6 +77,7 @@ class ModelConfig:
     oam_dropout: float = 0.1
     oam_warp: str = "release"  # "release" | "exact" feature warp in the OAM
     remat: bool = False  # rematerialise update iterations (less memory, more compute)
+    context_norm: str = "batch"  # "batch" (release) | "instance" (no batch statistics)
 
 
 @dataclass(frozen=True)

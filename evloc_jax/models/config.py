@@ -27,6 +27,9 @@ class RAFTConfig:
         samples at x + flow.
     remat: rematerialise each update iteration in the backward pass (nn.remat): less memory,
         about one more forward of the update block per iteration.
+    context_norm: "batch" (the release's context encoder) or "instance" (per-sample, no
+        parameters: no train/test gap from batch statistics; docs/results.md says why the
+        small synthetic model uses it).
     """
 
     event_channels: int = 2
@@ -42,6 +45,7 @@ class RAFTConfig:
     oam_dropout: float = 0.1
     oam_warp: str = "release"
     remat: bool = False
+    context_norm: str = "batch"
 
     def __post_init__(self):
         ints = ("event_channels", "feature_dim", "hidden_dim", "context_dim", "corr_levels",
@@ -59,6 +63,9 @@ class RAFTConfig:
             raise ValueError(
                 f"RAFTConfig.image_size must be (H, W), multiples of 8, got {self.image_size!r}")
         object.__setattr__(self, "image_size", size)
+        if self.context_norm not in ("batch", "instance"):
+            raise ValueError(f"RAFTConfig.context_norm must be 'batch' or 'instance', got "
+                             f"{self.context_norm!r}")
         if self.oam_warp not in WARP_MODES:
             raise ValueError(f"RAFTConfig.oam_warp must be one of {WARP_MODES}, got {self.oam_warp!r}")
 

@@ -103,7 +103,7 @@ class EventDepthRAFT(nn.Module):
         fmap2 = BasicEncoder(cfg.feature_dim, "instance", cfg.dropout, name="fnet_event")(events, train)
         pyramid = build_pyramid(correlation_volume(fmap1, fmap2), cfg.corr_levels)
 
-        ctx = BasicEncoder(cfg.hidden_dim + cfg.context_dim, "batch", cfg.dropout, name="cnet")(
+        ctx = BasicEncoder(cfg.hidden_dim + cfg.context_dim, cfg.context_norm, cfg.dropout, name="cnet")(
             depth, train)
         net = jnp.tanh(ctx[..., : cfg.hidden_dim])
         inp = nn.relu(ctx[..., cfg.hidden_dim:])

@@ -246,7 +246,8 @@ def infer_config(sd: Mapping[str, np.ndarray], image_size=None, **overrides) -> 
     kw = dict(event_channels=shape("fnet_event.conv1.weight")[1],
               feature_dim=shape("fnet_event.conv2.weight")[0], hidden_dim=hidden,
               context_dim=shape("cnet.conv2.weight")[0] - hidden, corr_levels=levels,
-              corr_radius=radius, oam="offset_head.fc1.weight" in sd)
+              corr_radius=radius, oam="offset_head.fc1.weight" in sd,
+              context_norm="batch" if "cnet.norm1.weight" in sd else "instance")
     if kw["oam"]:
         from evloc_jax.models.oam import oam_fc_inputs
 
