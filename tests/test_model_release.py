@@ -178,3 +178,34 @@ def test_garbage_pickle_and_non_state_dict(tmp_path):
     (tmp_path / "plain.pth").write_bytes(b"not a zip at all")
     with pytest.raises(ValueError, match="zip"):
         release.read_state_dict(tmp_path / "plain.pth")
+
+
+def test_instance_norm_context_encoder_round_trip(tmp_path):
+    """context_norm='instance': no batch statistics; the .pth has no cnet norm keys, and loading
+    it infers the norm and gives the same network (same flow)."""
+    cfg = RAFTConfig(feature_dim=32, hidden_dim=16, context_dim=16, corr_levels=2,
+                     context_norm="instance")
+    model = EventDepthRAFT(cfg)
+    v = init_variables(model, jax.random.PRNGKey(4))
+    assert "batch_stats" not in v or not v["batch_stats"]
+    path = tmp_path / "inorm.pth"
+    release.export(path, v, cfg)
+    sd = release.read_state_dict(path)
+    assert not [k for k in sd if k.startswith("cnet.norm") or ".norm" in k and k.startswith("cnet.")]
+    model2, v2 = release.load(path)
+    assert model2.config.context_norm == "instance" and model2.config == dataclasses_replace(cfg)
+    rng = np.random.default_rng(1)
+    d = jnp.asarray(rng.uniform(size=(1, 32, 32, 1)), jnp.float32)
+    e = jnp.asarray(rng.uniform(size=(1, 32, 32, 2)), jnp.float32)
+    a = model.apply(v, d, e, iters=2).flow_up
+    b = model2.apply(v2, d, e, iters=2).flow_up
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="context_norm"):
+        RAFTConfig(context_norm="group")
+
+
+def dataclasses_replace(cfg):
+    """The config that release.load infers: iters and image_size keep their defaults."""
+    import dataclasses
+
+    return dataclasses.replace(cfg, iters=RAFTConfig().iters, image_size=RAFTConfig().image_size)
