@@ -193,7 +193,7 @@ def test_instance_norm_context_encoder_round_trip(tmp_path):
     sd = release.read_state_dict(path)
     assert not [k for k in sd if k.startswith("cnet.norm") or ".norm" in k and k.startswith("cnet.")]
     model2, v2 = release.load(path)
-    assert model2.config.context_norm == "instance" and model2.config == dataclasses_replace(cfg)
+    assert model2.config.context_norm == "instance" and model2.config == inferred_config(cfg)
     rng = np.random.default_rng(1)
     d = jnp.asarray(rng.uniform(size=(1, 32, 32, 1)), jnp.float32)
     e = jnp.asarray(rng.uniform(size=(1, 32, 32, 2)), jnp.float32)
@@ -204,7 +204,7 @@ def test_instance_norm_context_encoder_round_trip(tmp_path):
         RAFTConfig(context_norm="group")
 
 
-def dataclasses_replace(cfg):
+def inferred_config(cfg):
     """The config that release.load infers: iters and image_size keep their defaults."""
     import dataclasses
 

@@ -4,8 +4,8 @@ The reference implementation: a ``lax.scan`` over the events in time order. Per 
 (2P+1)^2 patch (P = max(R, r)) of the event's polarity channel is read and written with
 dynamic_slice / dynamic_update_slice (the state is channel-major, (2, H, W), so the patch is one
 channel: half the work of a (K, K, 2) patch, ~1.8x faster on CPU), then the (2r+1)^2 x 2 window
-of the denoising count is read back. The state is padded by P on every side so that no clipping logic sits in
-the hot loop; padding pixels stay at the floor value, so they are never active and never count.
+of the denoising count is read back. The state is padded by P on every side so that no clipping
+logic sits in the hot loop; padding pixels stay at the floor value, so they are never active and never count.
 
 Times reach the device as float32 microseconds relative to the window start t0 plus t0 itself
 (see events/_inputs.py). ``timebase="absolute"`` (default with ``clip="release"``) rebuilds
