@@ -3,6 +3,7 @@
 import dataclasses
 
 import numpy as np
+import pytest
 
 from evloc_jax.data.synthetic import SimulationConfig
 from evloc_jax.data.synthetic.refine import refine_interval, tile_pixels, to_tiles
@@ -122,11 +123,11 @@ def test_hit_face_and_face_coordinates_match_the_hit_point():
     assert np.unique(k).size >= 4  # several faces in view
 
 
-def test_cameras_in_threads_give_the_sequential_events():
-    """``simulate_cameras`` (one thread per camera) hands each sink exactly the batches that the
-    camera gives when simulated alone, and re-raises a camera's error."""
-    import pytest
-
+@pytest.mark.parametrize("processes", [False, True], ids=["threads", "processes"])
+def test_parallel_cameras_give_the_sequential_events(processes):
+    """``simulate_cameras`` (one thread or one process per camera) hands each sink exactly the
+    batches that the camera gives when simulated alone, and re-raises a camera's error and a
+    sink's."""
     from evloc_jax.data.synthetic.simulate import simulate_cameras
 
     cfg = dataclasses.replace(CFG, duration=0.1, right_camera=True)
@@ -140,7 +141,8 @@ def test_cameras_in_threads_give_the_sequential_events():
     both = [[], []]
     ds = []
     stats = simulate_cameras(world, cfg, [(T, np.random.default_rng(s)) for T, s in cams],
-                             [lambda b, t, i=i: both[i].append((t, b)) for i in range(2)], ds.append)
+                             [lambda b, t, i=i: both[i].append((t, b)) for i in range(2)], ds.append,
+                             processes=processes)
     assert len(stats) == 2 and stats[0]["renders"] > 1
     assert abs(sum(ds) - 2 * cfg.duration) < 1e-9
     for got, want in zip(both, alone):
@@ -154,4 +156,16 @@ def test_cameras_in_threads_give_the_sequential_events():
 
     with pytest.raises(OSError, match="disk full"):
         simulate_cameras(world, cfg, [(T, np.random.default_rng(s)) for T, s in cams],
-                         [bad_sink, lambda b, t: None])
+                         [bad_sink, lambda b, t: None], processes=processes)
+    # a camera that fails inside its thread / process: a broken rng (None has no .normal)
+    with pytest.raises(AttributeError, match="normal"):
+        simulate_cameras(world, cfg, [(np.eye(4), np.random.default_rng(0)), (world.T_Cl_Cr, None)],
+                         [lambda b, t: None] * 2, processes=processes)
+
+
+def test_camera_processes_only_for_big_sequences():
+    from evloc_jax.data.synthetic.simulate import use_camera_processes
+
+    assert use_camera_processes(SimulationConfig(duration=10), 2)  # the 10 s 320 x 240 default
+    assert not use_camera_processes(SimulationConfig(duration=10), 1)
+    assert not use_camera_processes(dataclasses.replace(CFG, duration=2.0), 2)

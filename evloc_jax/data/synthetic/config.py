@@ -44,7 +44,7 @@ class SimulationConfig:
     psf_sigma_px: float = 1.0
     max_log_step: float = 1.0
     min_render_dt_us: int = 100
-    max_render_dt_us: int = 10_000
+    max_render_dt_us: int = 20_000
     refine_tile_px: int = 16
     speed: float = 1.0
     orbit_radius: float | None = None

@@ -10,4 +10,4 @@ grayscale frames.
 """
 
 SMALL_SENSOR = dict(width=160, height=128, supersample=1, pose_rate_hz=20.0, speed=0.5,
-                    min_render_dt_us=1000, max_log_step=3.0, grayscale=False)
+                    min_render_dt_us=1000, max_render_dt_us=10_000, max_log_step=3.0, grayscale=False)

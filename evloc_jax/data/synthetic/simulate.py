@@ -233,21 +233,41 @@ def simulate_camera_frames(world: World, config: SimulationConfig, T_off: np.nda
             "floor_intervals": n_floor, "max_log_change": max_change}
 
 
+# Below this much work (sub-samples x seconds) a camera process's start-up (~3 s: importing JAX,
+# compiling its own ray caster) costs more than the GIL contention of threads saves.
+PROCESS_MIN_WORK = 1.0e6
+
+
+def use_camera_processes(config: SimulationConfig, n_cams: int) -> bool:
+    """The default of ``simulate_cameras(processes=None)``: one process per camera when there are
+    several and the sequence is big enough (``PROCESS_MIN_WORK``), else threads."""
+    work = config.width * config.height * config.supersample ** 2 * config.duration
+    return n_cams > 1 and work >= PROCESS_MIN_WORK
+
+
 def simulate_cameras(world: World, config: SimulationConfig, cams: list, sinks: list[Callable],
-                     progress: Callable[[float], None] | None = None) -> list[dict]:
-    """Simulate several cameras (cams: [(T_off, rng)]) at once, one thread each, and feed each
-    camera's batches to its sink ``sinks[i](batch, t_us)`` on the calling thread in an order that
-    does not depend on thread timing: the pending batch with the smallest end time goes first
-    (ties: the lower camera index). So the same seed still writes byte-identical files, while the
-    cameras share the machine's cores (the ray caster releases the GIL). Returns each camera's
-    render statistics (``simulate_camera``); an exception in a camera is raised here."""
+                     progress: Callable[[float], None] | None = None,
+                     processes: bool | None = None) -> list[dict]:
+    """Simulate several cameras (cams: [(T_off, rng)]) at once and feed each camera's batches to
+    its sink ``sinks[i](batch, t_us)`` on the calling thread in an order that does not depend on
+    timing: the pending batch with the smallest end time goes first (ties: the lower camera
+    index). So the same seed writes byte-identical files however the cameras are run:
+    ``processes`` True: one Python process per camera (``camera_process``; no shared GIL),
+    False: one thread per camera (the ray caster releases the GIL, the numpy around it does not),
+    None: ``use_camera_processes``. Returns each camera's render statistics (``simulate_camera``);
+    an exception in a camera is raised here, and the other cameras are stopped."""
     import queue
     import threading
 
     if len(cams) == 1:
         return [simulate_camera(world, config, cams[0][0], cams[0][1], sinks[0], progress)]
+    if processes is None:
+        processes = use_camera_processes(config, len(cams))
     stop = threading.Event()
     queues = [queue.Queue(maxsize=4) for _ in cams]
+    procs: list = []
+    if processes:
+        from evloc_jax.data.synthetic import camera_process
 
     def work(i: int) -> None:
         def put(item):
@@ -260,20 +280,27 @@ def simulate_cameras(world: World, config: SimulationConfig, cams: list, sinks: 
             raise RuntimeError("simulation cancelled")
 
         try:
-            T_off, rng = cams[i]
-            stats = simulate_camera(world, config, T_off, rng, lambda b, t: put(("batch", b, t)))
-            put(("done", stats, None))
+            if processes:
+                for msg in camera_process.messages(procs[i]):
+                    put(msg)
+            else:
+                T_off, rng = cams[i]
+                stats = simulate_camera(world, config, T_off, rng, lambda b, t: put(("batch", b, t)))
+                put(("done", stats, None))
         except BaseException as e:  # handed to the caller
             if not stop.is_set():
                 put(("error", e, None))
 
     threads = [threading.Thread(target=work, args=(i,), daemon=True) for i in range(len(cams))]
-    for th in threads:
-        th.start()
     head: list = [None] * len(cams)
     stats: list = [None] * len(cams)
     last_t = [0] * len(cams)
     try:
+        if processes:
+            for T_off, rng in cams:
+                procs.append(camera_process.start(world, config, T_off, rng))
+        for th in threads:
+            th.start()
         while any(st is None for st in stats):
             for i, q in enumerate(queues):
                 while head[i] is None and stats[i] is None:
@@ -296,8 +323,15 @@ def simulate_cameras(world: World, config: SimulationConfig, cams: list, sinks: 
             last_t[i] = t_us
     finally:
         stop.set()
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
         for th in threads:
-            th.join()
+            if th.is_alive():
+                th.join()
+        for proc in procs:
+            proc.wait()
+            proc.stdout.close()
     return stats
 
 
@@ -308,14 +342,17 @@ def _check_name(name: str) -> None:
 
 def simulate_sequence(out_dir, name: str, config: SimulationConfig = SimulationConfig(), seed: int = 0,
                       progress: Callable[[float], None] | None = None,
-                      report: dict | None = None) -> SequencePaths:
+                      report: dict | None = None, camera_processes: bool | None = None) -> SequencePaths:
     """Simulate one sequence into ``out_dir`` (created if needed) and return its three paths.
 
     All three files are written to hidden temporary names in ``out_dir`` and renamed at the end,
     so an interrupted run never leaves a half-written file under a final name. ``progress(ds)``
     is called with each simulated time step in seconds (total = duration x number of cameras).
     ``report``, if given, receives per-camera render statistics (renders, rejected, max change)
-    and event counts. Raises ValueError (before writing anything) for a bad name, config or flight.
+    and event counts. ``camera_processes``: run the left and right cameras in a process each
+    (True), in threads (False) or choose by size (None; ``use_camera_processes``); the files are
+    the same either way. Raises ValueError (before writing anything) for a bad name, config or
+    flight.
     """
     if not isinstance(config, SimulationConfig):
         raise ValueError(f"config must be a SimulationConfig, got {type(config).__name__}")
@@ -326,7 +363,8 @@ def simulate_sequence(out_dir, name: str, config: SimulationConfig = SimulationC
     final = SequencePaths(out / f"{name}_data.h5", out / f"{name}_pose_gt.h5", out / f"{name}_global.pcd")
     temp = SequencePaths(*(out / f".{p.name}.partial" for p in final))
     try:
-        _write_all(world, config, seed, temp, progress, {} if report is None else report)
+        _write_all(world, config, seed, temp, progress, {} if report is None else report,
+                   camera_processes)
         for tmp, dst in zip(temp, final):
             os.replace(tmp, dst)
     finally:
@@ -336,7 +374,7 @@ def simulate_sequence(out_dir, name: str, config: SimulationConfig = SimulationC
 
 
 def _write_all(world: World, config: SimulationConfig, seed: int, paths: SequencePaths, progress,
-               report: dict) -> None:
+               report: dict, camera_processes: bool | None) -> None:
     root = np.random.SeedSequence([seed, 0xE7E47])
     rng_left, rng_right, rng_map, rng_gt = (np.random.default_rng(s) for s in root.spawn(4))
     end = int(round(config.duration * 1e6))
@@ -350,7 +388,7 @@ def _write_all(world: World, config: SimulationConfig, seed: int, paths: Sequenc
         groups = [f.create_group(f"prophesee/{cam_name}") for cam_name, _, _ in cams]
         writers = [writer.EventWriter(grp, end, extra_queries=ts) for grp in groups]
         all_stats = simulate_cameras(world, config, [(T_off, rng) for _, T_off, rng in cams],
-                                     [ew.append for ew in writers], progress)
+                                     [ew.append for ew in writers], progress, camera_processes)
         ts_map = None
         for (cam_name, T_off, _), grp, ew, stats in zip(cams, groups, writers, all_stats):
             idx = ew.finish()
