@@ -106,6 +106,9 @@ class EvalConfig:
     iters: int = 24
     metric: str = "exact"  # "exact" | "reference" (SPEC 11)
     max_reproj_error: float = 12.0  # pixels
+    # 1 = SPEC 10 (one flow + PnP). n > 1 (an extension, not in the paper): re-project the map at
+    # the estimate and run flow + PnP again, n - 1 more times (evaluate.py)
+    passes: int = 1
     out_dir: str = "results"
 
 
@@ -198,7 +201,7 @@ def _validate(cfg: Config, source: str) -> None:
     if h % 8 or w % 8 or h <= 0 or w <= 0:
         raise ValueError(f"{source}: data.crop = {list(cfg.data.crop)} must be positive multiples of 8")
     positive = {"train.lr": cfg.train.lr, "train.epochs": cfg.train.epochs,
-                "train.iters": cfg.train.iters, "eval.iters": cfg.eval.iters,
+                "train.iters": cfg.train.iters, "eval.iters": cfg.eval.iters, "eval.passes": cfg.eval.passes,
                 "data.batch_size": cfg.data.batch_size, "train.keep": cfg.train.keep,
                 "train.val_every": cfg.train.val_every, "train.log_every": cfg.train.log_every}
     for key, value in positive.items():

@@ -124,6 +124,35 @@ def test_oracle_flow_gives_near_zero_errors_and_writes_outputs(tiny_set, tmp_pat
     assert "initial" in res.table and "refined" in res.table and "outliers 0" in res.table
 
 
+def test_more_passes_refine_a_shrunk_flow(tiny_set):
+    """eval.passes: a predictor that moves every pixel only half way (0.5 x the oracle's flow)
+    leaves about half of the perturbation after one PnP; each further pass (the map projected
+    at the estimate, the flow predicted again) removes about half of what is left. With the
+    exact oracle a second pass stays exact (a wrong composition would undo the first pass)."""
+    import dataclasses
+
+    from evloc_jax.pose.evaluate import evaluate
+
+    cfg = tiny_set["cfg"]
+    oracle = dense_oracle(cfg.data.max_depth)
+    medians = []
+    for passes in (1, 2, 3):
+        c = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, passes=passes))
+        res = evaluate(c, lambda b: 0.5 * oracle(b), overlays=0, progress=False)
+        assert res.summary["outliers"] == 0
+        medians.append((res.summary["refined"]["t_median_cm"], res.summary["refined"]["r_median_deg"]))
+    init = res.summary["initial"]
+    assert medians[0][0] < 0.7 * init["t_median_cm"] and medians[0][1] < 0.7 * init["r_median_deg"]
+    for before, after in zip(medians, medians[1:]):
+        assert after[0] < 0.7 * before[0] and after[1] < 0.7 * before[1], medians
+    c = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, passes=2))
+    res = evaluate(c, oracle, overlays=0, progress=False)
+    assert res.records["ref_t_cm"].max() < 1.0 and res.records["ref_r_deg"].max() < 0.3
+    with pytest.raises(ValueError, match="eval.passes"):
+        evaluate(dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, passes=0)), oracle,
+                 overlays=0, progress=False)
+
+
 def test_target_flow_oracle_epe_f1_and_limit(tiny_set):
     """The target flow itself scores EPE 0 / F1 0; a zero flow scores the mean target magnitude
     over the masked pixels (numpy, pixel-weighted), and F1 = share of pixels with |target| > 3."""

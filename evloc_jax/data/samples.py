@@ -274,6 +274,21 @@ class SampleSource:
             offset = augment.crop_offset(h, w, cfg.crop, None)
             do_mirror, angle = False, 0.0
         S = np.asarray(params_to_transform(np.asarray(params, np.float32)), np.float32)
+        return self._assemble(k, sid, frame, points, intr, n_events, empty, S, offset, do_mirror, angle)
+
+    def get_with_perturbation(self, k: int, S: np.ndarray) -> dict[str, np.ndarray]:
+        """Test sample k (centred crop, no augmentation) with the perturbation S (4, 4) instead
+        of its CSV row: e.g. what remains after a first pose estimate (``eval.passes``)."""
+        if self.split != "test":
+            raise ValueError("get_with_perturbation is for the test split")
+        sid = self.ids[k]
+        frame, points, intr, n_events, empty = self.inputs(sid)
+        offset = augment.crop_offset(frame.shape[0], frame.shape[1], self.cfg.crop, None)
+        return self._assemble(k, sid, frame, points, intr, n_events, empty,
+                              np.asarray(S, np.float32), offset, False, 0.0)
+
+    def _assemble(self, k, sid, frame, points, intr, n_events, empty, S, offset, do_mirror, angle):
+        cfg = self.cfg
         try:
             out = assemble(frame, points, intr, S, crop=cfg.crop, offset=offset,
                            do_mirror=do_mirror, angle=angle, max_depth=cfg.max_depth,

@@ -19,6 +19,11 @@ initial pose (identity estimate) and of the refined one (``errors.pose_error``, 
 outlier (PnP failure) keeps the initial pose: its refined error is its initial error. A view with
 no map point inside the crop (``view_ok`` False) is not refined and not in the statistics; it is
 counted (``empty_views``) and listed in the CSV. Output files are described in ``report``.
+
+``eval.passes`` > 1 (an extension; SPEC 10 and the paper are one pass): the map is projected again
+at each successful estimate, the flow predicted again against the same event frame and PnP solved
+again, the estimates composed (``_more_passes``). Outliers are the first pass's failures; EPE and
+F1 are the first pass's.
 """
 
 from __future__ import annotations
@@ -141,6 +146,7 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
     metrics_fn = _per_sample_metrics()
     rows = {k: [] for k in FIELDS}
     kept = {}  # sample id -> what an overlay needs
+    estimates = {}  # sample id -> (S_true, S_est, success) (4, 4), (4, 4), bool
     max_depth = float(cfg.data.max_depth)
     with loader, tqdm(total=n_total, disable=not progress, desc="evaluate", unit="sample") as bar:
         for batch in loader.epoch_batches():
@@ -175,6 +181,7 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
                           int(pixels[j]))
                 for name, v in zip(FIELDS, values):
                     rows[name].append(v)
+                estimates[k] = (S_true[j], poses[j], bool(success[j]))
                 if k in picks and ok[j]:
                     kept[k] = {"events": batch["events"][j], "depth": batch["depth"][j, ..., 0] * max_depth,
                                "intrinsics": batch["intrinsics"][j], "S_true": S_true[j],
@@ -183,12 +190,79 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
             bar.update(int(take.sum()))
 
     records = {k: np.asarray(v) for k, v in rows.items()}
+    passes = int(getattr(cfg.eval, "passes", 1))
+    if passes < 1:
+        raise ValueError(f"eval.passes = {passes} must be >= 1")
+    if passes > 1 and len(records["id"]):
+        _more_passes(cfg, predict, source, estimates, passes - 1, pnp_options, batch_size)
+        S_est = np.stack([estimates[int(k)][1] for k in records["id"]])
+        S_true = np.stack([estimates[int(k)][0] for k in records["id"]])
+        t, r = _pose_errors(S_est, S_true, metric)
+        good = records["success"].astype(bool)
+        records["ref_t_cm"] = np.where(good, t, records["init_t_cm"])
+        records["ref_r_deg"] = np.where(good, r, records["init_r_deg"])
+        for k, item in kept.items():
+            item["S_est"] = estimates[k][1]
+            i = int(np.flatnonzero(records["id"] == k)[0])
+            item["errors"] = item["errors"][:2] + (records["ref_t_cm"][i], records["ref_r_deg"][i])
     summary = report.summarize(records, metric=metric)
     table = report.format_table(summary, title=title)
     files = {}
     if out_dir is not None:
         files = write_outputs(out_dir, records, summary, kept, cfg, source)
     return EvalResult(records, summary, table, files)
+
+
+class _ResidualSource:
+    """Test samples ``keys[i]`` of ``source`` with the perturbations ``S[i]`` (what is left after
+    an estimate: S_true @ inv(S_est)); the sample ids stay the source's."""
+
+    def __init__(self, source, keys, S):
+        self.source, self.keys, self.S = source, list(keys), list(S)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def get(self, index, rng):
+        return self.source.get_with_perturbation(self.keys[index], self.S[index])
+
+
+def _more_passes(cfg, predict, source, estimates: dict, n_more: int, pnp_options, batch_size: int):
+    """``eval.passes`` > 1: for every sample whose estimate so far succeeded, project the map at
+    the estimate (the depth input of the residual perturbation), predict the flow again against
+    the same event frame, solve PnP and compose: S_est <- S_pass @ S_est. A pass that fails (PnP
+    failure, or an empty view at the estimate) keeps the previous estimate and stops refining that
+    sample. Updates ``estimates`` in place."""
+    from evloc_jax.data.pipeline import Loader
+
+    max_depth = float(cfg.data.max_depth)
+    active = {k for k, (_, _, ok) in estimates.items() if ok}
+    for _ in range(n_more):
+        keys = sorted(active)
+        if not keys:
+            return
+        residual = [estimates[k][0] @ np.linalg.inv(estimates[k][1]) for k in keys]
+        loader = Loader(_ResidualSource(source, keys, residual), min(batch_size, len(keys)), seed=0,
+                        shuffle=False, drop_remainder=False, num_workers=int(cfg.data.num_workers))
+        with loader:
+            for batch in loader.epoch_batches():
+                ok = np.asarray(batch["batch_valid"], bool) & np.asarray(batch["view_ok"], bool)
+                ids = np.asarray(batch["sample_id"], np.int64)
+                for j in np.flatnonzero(~ok & np.asarray(batch["batch_valid"], bool)):
+                    active.discard(int(ids[j]))
+                if not ok.any():
+                    continue
+                flow = np.asarray(predict(batch), np.float32)
+                depth_m = batch["depth"][ok, ..., 0].astype(np.float64) * max_depth
+                res = stack_results(solve_pnp_batch(flow[ok], depth_m, batch["intrinsics"][ok],
+                                                    options=pnp_options))
+                for j, pose, good in zip(np.flatnonzero(ok), res["poses"], res["success"]):
+                    k = int(ids[j])
+                    if good:
+                        S_true, S_est, _ = estimates[k]
+                        estimates[k] = (S_true, np.asarray(pose, np.float64) @ S_est, True)
+                    else:
+                        active.discard(k)
 
 
 def write_outputs(out_dir, records, summary, kept, cfg, source) -> dict:
