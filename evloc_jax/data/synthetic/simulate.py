@@ -422,8 +422,7 @@ def _write_grayscale(f, world: World, config: SimulationConfig, ts: np.ndarray, 
     frames = np.stack([np.exp(render(int(t))) - LOG_EPS for t in ts])
     frames = np.clip(np.rint(frames * 255), 0, 255).astype(np.uint8)[..., None]
     grp = f.create_group("ovc/left")
-    grp.create_dataset("data", data=frames, chunks=(1, config.height, config.width, 1),
-                       compression="lzf", track_times=False)
+    writer.write_chunked(grp, "data", frames, (1, config.height, config.width, 1))
     writer.write_calib(grp.create_group("calib"), config.intrinsics, config.width, config.height, np.eye(4))
     writer.put(f["ovc"], "ts", ts)
     writer.put(f["ovc"], "ts_map_prophesee_left_t", ts_map.astype(np.uint64))

@@ -1,7 +1,11 @@
 """Deterministic writers for the M3ED layout (SPEC 13): HDF5 event streams, poses, binary PCD.
 
 Every dataset is created with fixed settings (lzf, fixed chunk sizes, ``track_times=False``) and
-the file with a fixed ``libver``, so the same content gives byte-identical files.
+the file with a fixed ``libver``, so the same content gives byte-identical files. Compressed
+chunks are encoded here (``lzf.compress``, deterministic) and written with HDF5's direct chunk
+write: h5py's LZF filter can encode the same chunk to different bytes from run to run (see
+``lzf.py``). A chunk that LZF does not shrink is stored raw with the filter skipped (filter mask
+1), as HDF5 does for an optional filter. Readers decode both with the ordinary LZF filter.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from evloc_jax.data.synthetic import lzf
 from evloc_jax.data.synthetic.events import EventBatch
 
 EVENT_CHUNK = 1 << 16
@@ -28,10 +33,45 @@ def put(group: h5py.Group, name: str, data, *, compress: bool = False) -> None:
         return
     data = np.asarray(data)
     if compress and data.size:
-        chunks = (min(len(data), 1024),) + data.shape[1:]
-        group.create_dataset(name, data=data, chunks=chunks, compression="lzf", track_times=False)
+        write_chunked(group, name, data, (min(len(data), 1024),) + data.shape[1:])
     else:
         group.create_dataset(name, data=data, track_times=False)
+
+
+def _distances(chunk: np.ndarray) -> tuple[int, ...]:
+    """Back-reference distances tried for a chunk: the element size (numbers), and the byte and
+    the row for images ((..., H, W, C) uint8)."""
+    if chunk.dtype == np.uint8 and chunk.ndim >= 3:
+        return (1, chunk.shape[-2] * chunk.shape[-1])
+    return (chunk.dtype.itemsize,)
+
+
+def write_chunk(ds: h5py.Dataset, offset: tuple[int, ...], chunk: np.ndarray) -> None:
+    """Write one whole chunk (shape ``ds.chunks``, zero-padded at the dataset's far edge) at
+    ``offset``, LZF-encoded by ``lzf.compress``, or raw (filter mask 1) if that is not smaller."""
+    chunk = np.ascontiguousarray(chunk, ds.dtype)
+    raw = chunk.tobytes()
+    enc = lzf.compress(chunk, _distances(chunk))
+    if len(enc) < len(raw):
+        ds.id.write_direct_chunk(offset, enc, filter_mask=0)
+    else:
+        ds.id.write_direct_chunk(offset, raw, filter_mask=1)
+
+
+def write_chunked(group: h5py.Group, name: str, data: np.ndarray, chunks: tuple[int, ...]) -> h5py.Dataset:
+    """A chunked, LZF dataset holding ``data``, every chunk written by ``write_chunk`` (the chunk
+    grid runs along axis 0 only: ``chunks[1:] == data.shape[1:]``)."""
+    if tuple(chunks[1:]) != data.shape[1:]:
+        raise ValueError(f"write_chunked: chunks {chunks} must span every axis but the first of {data.shape}")
+    ds = group.create_dataset(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
+                              compression="lzf", track_times=False)
+    step = chunks[0]
+    for start in range(0, len(data), step):
+        part = data[start:start + step]
+        if len(part) < step:
+            part = np.concatenate([part, np.zeros((step - len(part),) + data.shape[1:], data.dtype)])
+        write_chunk(ds, (start,) + (0,) * (data.ndim - 1), part)
+    return ds
 
 
 def write_calib(group: h5py.Group, intrinsics, width: int, height: int, T_to_left: np.ndarray) -> None:
@@ -86,25 +126,46 @@ class EventWriter:
                 compression="lzf", track_times=False)
         self.ms = FirstIndex(np.arange(duration_us // 1000 + 1, dtype=np.int64) * 1000)
         self.extra = FirstIndex(np.zeros(0) if extra_queries is None else extra_queries)
-        self.n = 0
+        self.n = 0  # events appended
+        self.written = 0  # events in whole chunks already written
+        self.pending = {name: [] for name in self.sets}
         self.last_t = -1
 
     def append(self, batch: EventBatch, covered_until: int) -> None:
         if len(batch):
             if batch.t[0] < self.last_t or np.any(np.diff(batch.t) < 0):
                 raise ValueError("EventWriter.append: events are not sorted by time")
-            n1 = self.n + len(batch)
-            for name in ("x", "y", "t", "p"):
-                ds = self.sets[name]
-                ds.resize((n1,))
-                ds[self.n : n1] = getattr(batch, name)
-            self.n = n1
+            for name in self.sets:
+                self.pending[name].append(getattr(batch, name))
+            self.n += len(batch)
             self.last_t = int(batch.t[-1])
+            if self.n - self.written >= EVENT_CHUNK:
+                self._flush(final=False)
         self.ms.add(batch.t, covered_until)
         self.extra.add(batch.t, covered_until)
 
+    def _flush(self, final: bool) -> None:
+        """Write the pending events' whole chunks (and, when ``final``, the last partial one)."""
+        n_chunks = (self.n - self.written) // EVENT_CHUNK
+        end = self.n if final else self.written + n_chunks * EVENT_CHUNK
+        if end == self.written:
+            return
+        for name, ds in self.sets.items():
+            ds.resize((max(end, ds.shape[0]) if not final else self.n,))
+        for name, ds in self.sets.items():
+            buf = np.concatenate(self.pending[name])
+            done = end - self.written
+            for k in range(0, done, EVENT_CHUNK):
+                part = buf[k:k + EVENT_CHUNK]
+                if len(part) < EVENT_CHUNK:
+                    part = np.concatenate([part, np.zeros(EVENT_CHUNK - len(part), ds.dtype)])
+                write_chunk(ds, (self.written + k,), part)
+            self.pending[name] = [buf[done:]] if done < len(buf) else []
+        self.written = end
+
     def finish(self) -> np.ndarray:
-        """Write ms_map_idx; return the index of the extra queries (uint64)."""
+        """Write the last events and ms_map_idx; return the index of the extra queries (uint64)."""
+        self._flush(final=True)
         put(self.group, "ms_map_idx", self.ms.result(), compress=True)
         return self.extra.result()
 
