@@ -87,3 +87,34 @@ def test_direct_chunks_read_back_through_the_h5py_filter(tmp_path):
     with pytest.raises(ValueError, match="span every axis"):
         with writer.open_h5(tmp_path / "d.h5") as f:
             writer.write_chunked(f, "frames", frames, (1, 8, 24, 1))
+
+
+def test_event_writer_chunks_do_not_depend_on_how_batches_arrive(tmp_path):
+    """150 k events (three chunks, the last partial) appended in two different splits: the same
+    events read back, and the same file bytes (chunks are encoded whole)."""
+    import hashlib
+
+    from evloc_jax.data.synthetic.events import EventBatch
+
+    rng = np.random.default_rng(1)
+    n = 150_000
+    t = np.sort(rng.integers(0, 2_000_000, n))
+    x, y = rng.integers(0, 320, n).astype(np.uint16), rng.integers(0, 240, n).astype(np.uint16)
+    p = rng.integers(0, 2, n).astype(np.int8)
+    digests = []
+    for split_seed in (2, 3):
+        cuts = np.sort(np.random.default_rng(split_seed).choice(np.arange(1, n), 30, replace=False))
+        path = tmp_path / f"e{split_seed}.h5"
+        with writer.open_h5(path) as f:
+            ew = writer.EventWriter(f.create_group("prophesee/left"), 2_000_000)
+            for a, b in zip(np.r_[0, cuts], np.r_[cuts, n]):
+                ew.append(EventBatch(x[a:b], y[a:b], t[a:b], p[a:b]), int(t[b - 1]))
+            ew.finish()
+        with h5py.File(path) as f:
+            g = f["prophesee/left"]
+            for name, want in (("t", t), ("x", x), ("y", y), ("p", p)):
+                np.testing.assert_array_equal(g[name][:], want)
+            assert g["t"].id.get_num_chunks() == 3
+            np.testing.assert_array_equal(g["ms_map_idx"][:], np.searchsorted(t, np.arange(2001) * 1000))
+        digests.append(hashlib.md5(path.read_bytes()).hexdigest())
+    assert digests[0] == digests[1]

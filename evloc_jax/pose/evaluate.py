@@ -190,7 +190,7 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
             bar.update(int(take.sum()))
 
     records = {k: np.asarray(v) for k, v in rows.items()}
-    passes = int(getattr(cfg.eval, "passes", 1))
+    passes = int(cfg.eval.passes)
     if passes < 1:
         raise ValueError(f"eval.passes = {passes} must be >= 1")
     if passes > 1 and len(records["id"]):

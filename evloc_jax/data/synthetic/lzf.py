@@ -29,6 +29,11 @@ def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts, np.flatnonzero(edges == -1) - starts
 
 
+def _within(counts: np.ndarray) -> np.ndarray:
+    """0, 1, .., counts[0] - 1, 0, .., counts[1] - 1, ...: the rank of each item in its group."""
+    return np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
 def _encode_one(b: np.ndarray, d: int) -> np.ndarray:
     n = b.size
     eq = np.zeros(n, bool)
@@ -40,7 +45,7 @@ def _encode_one(b: np.ndarray, d: int) -> np.ndarray:
     q, r = length // MAX_MATCH, length % MAX_MATCH
     count = q + (r >= 3)
     run = np.repeat(np.arange(s.size), count)
-    j = np.arange(run.size) - np.repeat(np.cumsum(count) - count, count)
+    j = _within(count)
     m_start = s[run] + MAX_MATCH * j
     m_len = np.where(j < q[run], MAX_MATCH, r[run])
     cover = np.zeros(n + 1, np.int32)
@@ -51,7 +56,7 @@ def _encode_one(b: np.ndarray, d: int) -> np.ndarray:
     ls, ll = _runs(literal)
     pieces = -(-ll // MAX_LITERAL)
     lrun = np.repeat(np.arange(ls.size), pieces)
-    k = np.arange(lrun.size) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+    k = _within(pieces)
     l_start = ls[lrun] + MAX_LITERAL * k
     l_len = np.minimum(MAX_LITERAL, ll[lrun] - MAX_LITERAL * k)
     # tokens in input order: (start, length, is_match)
@@ -67,7 +72,7 @@ def _encode_one(b: np.ndarray, d: int) -> np.ndarray:
     out[off[lit]] = tok_len[lit] - 1
     # literal bytes: each literal token copies b[start : start + len] to out[off + 1 :]
     lt_len = tok_len[lit]
-    within = np.arange(int(lt_len.sum())) - np.repeat(np.cumsum(lt_len) - lt_len, lt_len)
+    within = _within(lt_len)
     out[np.repeat(off[lit] + 1, lt_len) + within] = b[np.repeat(start[lit], lt_len) + within]
     code = tok_len[is_match] - 2
     o = d - 1

@@ -47,9 +47,14 @@ def _distances(chunk: np.ndarray) -> tuple[int, ...]:
 
 
 def write_chunk(ds: h5py.Dataset, offset: tuple[int, ...], chunk: np.ndarray) -> None:
-    """Write one whole chunk (shape ``ds.chunks``, zero-padded at the dataset's far edge) at
-    ``offset``, LZF-encoded by ``lzf.compress``, or raw (filter mask 1) if that is not smaller."""
-    chunk = np.ascontiguousarray(chunk, ds.dtype)
+    """Write one chunk at ``offset``: ``chunk`` has the shape ``ds.chunks`` or, at the dataset's
+    far edge, fewer rows (zero-padded here to a whole chunk). LZF-encoded by ``lzf.compress``,
+    or raw (filter mask 1) if that is not smaller."""
+    chunk = np.asarray(chunk, ds.dtype)
+    if len(chunk) < ds.chunks[0]:
+        pad = np.zeros((ds.chunks[0] - len(chunk),) + chunk.shape[1:], ds.dtype)
+        chunk = np.concatenate([chunk, pad])
+    chunk = np.ascontiguousarray(chunk)
     raw = chunk.tobytes()
     enc = lzf.compress(chunk, _distances(chunk))
     if len(enc) < len(raw):
@@ -65,12 +70,8 @@ def write_chunked(group: h5py.Group, name: str, data: np.ndarray, chunks: tuple[
         raise ValueError(f"write_chunked: chunks {chunks} must span every axis but the first of {data.shape}")
     ds = group.create_dataset(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
                               compression="lzf", track_times=False)
-    step = chunks[0]
-    for start in range(0, len(data), step):
-        part = data[start:start + step]
-        if len(part) < step:
-            part = np.concatenate([part, np.zeros((step - len(part),) + data.shape[1:], data.dtype)])
-        write_chunk(ds, (start,) + (0,) * (data.ndim - 1), part)
+    for start in range(0, len(data), chunks[0]):
+        write_chunk(ds, (start,) + (0,) * (data.ndim - 1), data[start:start + chunks[0]])
     return ds
 
 
@@ -150,16 +151,12 @@ class EventWriter:
         end = self.n if final else self.written + n_chunks * EVENT_CHUNK
         if end == self.written:
             return
+        done = end - self.written
         for name, ds in self.sets.items():
-            ds.resize((max(end, ds.shape[0]) if not final else self.n,))
-        for name, ds in self.sets.items():
+            ds.resize((end,))  # grows only: a shrink would rewrite the edge chunk through h5py's filter
             buf = np.concatenate(self.pending[name])
-            done = end - self.written
             for k in range(0, done, EVENT_CHUNK):
-                part = buf[k:k + EVENT_CHUNK]
-                if len(part) < EVENT_CHUNK:
-                    part = np.concatenate([part, np.zeros(EVENT_CHUNK - len(part), ds.dtype)])
-                write_chunk(ds, (self.written + k,), part)
+                write_chunk(ds, (self.written + k,), buf[k:min(k + EVENT_CHUNK, done)])
             self.pending[name] = [buf[done:]] if done < len(buf) else []
         self.written = end
 
