@@ -109,6 +109,10 @@ class EvalConfig:
     # 1 = SPEC 10 (one flow + PnP). n > 1 (an extension, not in the paper): re-project the map at
     # the estimate and run flow + PnP again, n - 1 more times (evaluate.py)
     passes: int = 1
+    # (H, W) of the centred test crop, pixels; empty: data.crop. The network is fully convolutional
+    # (without the OAM, whose FC fixes the size), so it can be tested on more of the image than it
+    # was trained on: a wider view separates rotation from translation better (docs/results.md)
+    crop: tuple[int, ...] = ()
     out_dir: str = "results"
 
 
@@ -200,6 +204,15 @@ def _validate(cfg: Config, source: str) -> None:
     h, w = cfg.data.crop
     if h % 8 or w % 8 or h <= 0 or w <= 0:
         raise ValueError(f"{source}: data.crop = {list(cfg.data.crop)} must be positive multiples of 8")
+    if cfg.eval.crop:
+        eh, ew = (tuple(cfg.eval.crop) + (0, 0))[:2]
+        if len(cfg.eval.crop) != 2 or eh % 8 or ew % 8 or eh <= 0 or ew <= 0:
+            raise ValueError(f"{source}: eval.crop = {list(cfg.eval.crop)} must be [] (data.crop) "
+                             "or two positive multiples of 8, [H, W]")
+        if cfg.model.oam and tuple(cfg.eval.crop) != tuple(cfg.data.crop):
+            raise ValueError(f"{source}: eval.crop = {list(cfg.eval.crop)} differs from data.crop "
+                             f"= {list(cfg.data.crop)}, but the OAM's FC layer fixes the input size; "
+                             "drop eval.crop or turn model.oam off")
     positive = {"train.lr": cfg.train.lr, "train.epochs": cfg.train.epochs,
                 "train.iters": cfg.train.iters, "eval.iters": cfg.eval.iters, "eval.passes": cfg.eval.passes,
                 "data.batch_size": cfg.data.batch_size, "train.keep": cfg.train.keep,
@@ -336,3 +349,10 @@ __all__ = [
     "load_config", "config_from_dict", "config_to_dict", "save_config", "read_saved_config",
     "diff_configs", "model_config",
 ]
+
+
+def test_config(cfg: Config) -> Config:
+    """``cfg`` as the pose evaluation uses it: ``data.crop`` replaced by ``eval.crop`` when set."""
+    if not cfg.eval.crop or tuple(cfg.eval.crop) == tuple(cfg.data.crop):
+        return cfg
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, crop=tuple(cfg.eval.crop)))

@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.time()
     ckpt = check_checkpoint(args.ckpt)
     cfg = resolve_config(ckpt, args.config)
-    crop = tuple(cfg.data.crop)
+    crop = tuple(cfg.eval.crop or cfg.data.crop)  # the test crop (evaluate uses eval.crop when set)
     if crop[0] > args.height or crop[1] > args.width:
         raise ValueError(f"the checkpoint's crop {crop[0]}x{crop[1]} does not fit the simulated "
                          f"{args.height}x{args.width} image: raise --height/--width")

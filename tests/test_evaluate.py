@@ -365,3 +365,34 @@ def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
     assert "--intrinsics" in capsys.readouterr().err
     assert main(common + ["--map", str(tmp_path / "map_cam.npy"), "--crop", "96,64"]) == 2
     assert "larger than" in capsys.readouterr().err
+
+
+def test_eval_crop_tests_on_a_wider_view_than_training(tiny_set):
+    """eval.crop replaces data.crop for the pose evaluation only: the predictor sees the wider
+    centred crop, and the oracle is still exact there (the crop's intrinsics follow the crop)."""
+    import dataclasses
+
+    from evloc_jax.config import config_from_dict, test_config
+    from evloc_jax.pose.evaluate import evaluate
+
+    cfg = tiny_set["cfg"]
+    small = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, crop=(H - 16, W - 16)))
+    oracle, seen = dense_oracle(cfg.data.max_depth), []
+
+    def predict(batch):
+        seen.append(batch["depth"].shape[1:3])
+        return oracle(batch)
+
+    evaluate(small, predict, overlays=0, progress=False, limit=2)
+    assert set(seen) == {(H - 16, W - 16)}
+    wide = dataclasses.replace(small, eval=dataclasses.replace(small.eval, crop=(H, W)))
+    assert test_config(wide).data.crop == (H, W) and test_config(small) is small
+    seen.clear()
+    res = evaluate(wide, predict, overlays=0, progress=False)
+    assert set(seen) == {(H, W)}
+    assert res.records["ref_t_cm"].max() < 1.0 and res.records["ref_r_deg"].max() < 0.3
+    with pytest.raises(ValueError, match=r"eval.crop = \[30, 40\] must be"):
+        config_from_dict({"eval": {"crop": [30, 40]}})
+    with pytest.raises(ValueError, match="the OAM's FC layer fixes the input size"):
+        config_from_dict({"data": {"crop": [64, 96]}, "model": {"oam": True},
+                          "eval": {"crop": [64, 128]}})

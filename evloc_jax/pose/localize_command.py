@@ -11,7 +11,7 @@ Map: --map F (.pcd or .npy (N, 3), metres). Without --pose it is in the initial 
 with --pose P (4 x 4 T_world_cam of the initial camera, camera -> world; .npy or text) it is in
 the world frame. Intrinsics: --intrinsics fx,fy,cx,cy of the full image (--size H,W for --events
 without height/width). The map's depth image and the event frame are cropped (centred) to
---crop H,W (default: data.crop of the config).
+--crop H,W (default: eval.crop of the config, else data.crop).
 
 Output: the estimate S (initial camera -> refined camera, SPEC 5), the refined camera pose
 (``T_world_cam @ inv(S)`` with --pose, else ``inv(S)`` in initial-camera coordinates), PnP
@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "world frame; without it the map is in the initial camera frame")
     parser.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy of the full image (pixels)")
     parser.add_argument("--size", default=None, help="H,W of the full image (pixels)")
-    parser.add_argument("--crop", default=None, help="H,W centred crop (default: data.crop)")
+    parser.add_argument("--crop", default=None, help="H,W centred crop (default: eval.crop, else data.crop)")
     parser.add_argument("--ckpt", required=True, help="orbax checkpoint folder or release .pth")
     parser.add_argument("--config", default=None, help="experiment TOML (default: the checkpoint's)")
     parser.add_argument("--iters", type=int, default=None, help="RAFT iterations (default eval.iters)")
@@ -145,7 +145,8 @@ def run(args: argparse.Namespace) -> int:
         intr = np.asarray(_floats(args.intrinsics, 4, "--intrinsics"), np.float64)
     if intr is None:
         raise ValueError("pass --intrinsics fx,fy,cx,cy (pixels, full image)")
-    crop = tuple(int(v) for v in _floats(args.crop, 2, "--crop")) if args.crop else tuple(cfg.data.crop)
+    crop = (tuple(int(v) for v in _floats(args.crop, 2, "--crop")) if args.crop
+            else tuple(cfg.eval.crop or cfg.data.crop))
     h, w = frame.shape[:2]
     if crop[0] > h or crop[1] > w:
         raise ValueError(f"crop {crop[0]}x{crop[1]} is larger than the {h}x{w} image: pass --crop H,W")
