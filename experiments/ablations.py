@@ -1,6 +1,6 @@
 """Ablations at the synthetic small scale, one table (docs/results.md).
 
-    python experiments/ablations.py --data /work/synthdata/seq [--cache DIR] [--rows tsts,ts,...]
+    python experiments/ablations.py --data data/synthetic [--cache DIR] [--rows tsts,ts,...]
 
 Rows (every row: configs/synthetic_small.toml with a reduced budget, seed 0):
   tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels, from scratch: training
@@ -112,7 +112,7 @@ def table(results) -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default="/work/synthdata/seq")
+    p.add_argument("--data", default="data/synthetic")
     p.add_argument("--runs", default="runs/ablations")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated, of {list(ROWS)}")
     p.add_argument("--cache", default="", help="data.cache_dir of the rows (evloc preprocess)")

@@ -1,14 +1,13 @@
 """Proof on synthetic data: train on simulated scenes, localise on held-out ones (docs/results.md).
 
-    python experiments/synthetic_benchmark.py --data /work/synthdata/seq            # everything
+    python experiments/synthetic_benchmark.py --data data/synthetic            # everything
     python experiments/synthetic_benchmark.py --data DIR --ckpt evloc_jax/assets/demo_small.pth
 
 1. simulates the sequences of ``experiments/synthetic_data.py`` that are missing (training scenes
    seeds 0..59, the validation scene seed 60, held-out test scenes seeds 100, 101);
 2. trains with the project's command, ``evloc train --config configs/synthetic_small.toml --set
-   data.root=DIR``, in two stages (``STAGE2``; skipped when ``--ckpt`` is given or the run folders
-   already have checkpoints),
-   and exports the weights as a float16 release-layout ``.pth`` (``--export``, default
+   data.root=DIR`` (3 epochs, ~90 min on 2 cores; skipped when ``--ckpt`` is given or the run
+   folder already has checkpoints), and exports the weights as a float16 release-layout ``.pth`` (``--export``, default
    ``evloc_jax/assets/demo_small.pth``, with the config
    copied beside it as ``demo_small.toml``; through ``models.release``), which is what is evaluated;
 3. evaluates (SPEC 10, 11) on each held-out sequence, left camera, with the fixed perturbation CSV
@@ -34,11 +33,6 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 TEST_SEQUENCES = ("synth_test_0", "synth_test_1")
 CONFIG = ROOT / "configs" / "synthetic_small.toml"
-# Training is two runs of the same config (docs/results.md): stage 1 as the config says (2 epochs,
-# one-cycle lr 4e-4, ~48 min), then stage 2 from stage 1's weights with a fresh one-cycle over 3
-# more epochs (~73 min): 5835 steps, ~2 h in all on 2 cores.
-STAGE1_WORKDIR = "runs/synthetic_small"
-STAGE2 = ["train.epochs=3", "train.warmup=0.05"]
 
 
 def perturbation_csv(sequence: str) -> Path:
@@ -116,14 +110,15 @@ def proof_lines(summary: dict) -> tuple[list[str], bool]:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default="/work/synthdata/seq", help="folder of the simulated sequences")
+    p.add_argument("--data", default="data/synthetic", help="folder of the simulated sequences")
     p.add_argument("--config", default=str(CONFIG))
-    p.add_argument("--workdir", default="runs/synthetic_small_long",
-                   help="training run folder (stage 2; stage 1 goes to runs/synthetic_small)")
+    p.add_argument("--workdir", default="runs/synthetic_small", help="training run folder")
+    p.add_argument("--train-set", dest="train_overrides", action="append", default=[],
+                   help="config override for training only, e.g. \"data.cache_dir='DIR'\"")
     p.add_argument("--ckpt", help="evaluate these weights (.pth or run folder) instead of training")
     p.add_argument("--export", default=str(ROOT / "evloc_jax" / "assets" / "demo_small.pth"),
                    help="where the trained weights are exported (float16 .pth) and evaluated from")
-    p.add_argument("--out", default="runs/synthetic_small_long/benchmark", help="results folder")
+    p.add_argument("--out", default="runs/synthetic_small/benchmark", help="results folder")
     p.add_argument("--limit", type=int, help="only the first N samples of each sequence (smoke test)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    help="config override for the evaluation, e.g. eval.iters=24")
@@ -140,10 +135,7 @@ def main() -> int:
     ckpt = a.ckpt
     if ckpt is None:
         if not (Path(a.workdir) / "checkpoints" / "latest").is_dir():
-            if not (Path(STAGE1_WORKDIR) / "checkpoints" / "latest").is_dir():
-                train(Path(a.config), a.data, STAGE1_WORKDIR)
-            stage2 = [*STAGE2, f"train.init_from='{STAGE1_WORKDIR}/checkpoints'"]
-            train(Path(a.config), a.data, a.workdir, [x for o in stage2 for x in ("--set", o)])
+            train(Path(a.config), a.data, a.workdir, [x for o in a.train_overrides for x in ("--set", o)])
         ckpt = str(export_half(a.workdir, cfg, Path(a.export), Path(a.config)))
     model, variables = load_model(ckpt, cfg)
     out = Path(a.out)

@@ -1,6 +1,6 @@
 """The simulated sequences of the synthetic benchmark and the ablations (docs/results.md).
 
-    python experiments/synthetic_data.py --out /work/synthdata/seq [--only train,test,biased]
+    python experiments/synthetic_data.py --out data/synthetic [--only train,test,biased]
 
 Every sequence is written once (an existing one is kept). Scenes come from the simulator's seed:
 training seeds 0..59 (0..5: 4 s, 6..59: 2 s), held-out test seeds 100, 101 (different rooms, objects, textures and
@@ -61,7 +61,7 @@ def simulate(out: str, names) -> None:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="/work/synthdata/seq", help="folder of the sequences")
+    p.add_argument("--out", default="data/synthetic", help="folder of the sequences")
     p.add_argument("--only", default="test,val,train,biased",
                    help="groups: train, test, val, biased")
     a = p.parse_args()

@@ -1,7 +1,7 @@
 """Choose the test-time RAFT iterations and the PnP inlier threshold on the validation scene.
 
-    python experiments/tune_on_validation.py --ckpt runs/synthetic_small_long \
-        --data /work/synthdata/seq --iters 6 12 24 --thresholds 1 2 3 5 8 --passes 1 2 3
+    python experiments/tune_on_validation.py --ckpt runs/synthetic_small \
+        --data data/synthetic --iters 6 12 24 --thresholds 1 2 3 5 8 --passes 1 2 3
 
 Evaluates the weights on ``data.test_sequence`` of the config (for ``synthetic_small``:
 ``synth_val_0``, a scene that is neither trained on nor tested) with its perturbation CSV, for
@@ -27,7 +27,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="run folder or .pth to evaluate")
     p.add_argument("--config", default=str(ROOT / "configs" / "synthetic_small.toml"))
-    p.add_argument("--data", default="/work/synthdata/seq", help="folder of the simulated sequences")
+    p.add_argument("--data", default="data/synthetic", help="folder of the simulated sequences")
     p.add_argument("--iters", type=int, nargs="+", default=[6, 12, 24])
     p.add_argument("--thresholds", type=float, nargs="+", default=[1, 2, 3, 5, 8])
     p.add_argument("--passes", type=int, nargs="+", default=[1])
