@@ -78,6 +78,7 @@ class ModelConfig:
     oam_warp: str = "release"  # "release" | "exact" feature warp in the OAM
     remat: bool = False  # rematerialise update iterations (less memory, more compute)
     context_norm: str = "batch"  # "batch" (release) | "instance" (no batch statistics)
+    encoder_widths: tuple[int, int, int] = (64, 96, 128)  # encoder stages at 1/2, 1/4, 1/8 (RAFT's)
 
 
 @dataclass(frozen=True)

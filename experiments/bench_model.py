@@ -4,11 +4,17 @@
     python experiments/bench_model.py --small    # 256 x 320 only (CPU-friendly)
     python experiments/bench_model.py --oam --remat --repeats 5
     python experiments/bench_model.py --sizes 600x960 --train-batch 1 --remat   # fits 24 GB
+    python experiments/bench_model.py --config configs/synthetic_small.toml --sizes 96x128 \
+        --train-batch 4 --train-iters 6 --test-iters 12 --widths 64,96,128 32,48,64
+        # the small model's encoder stage widths; ratios against the first
 
 Forward: test mode (batch 1, 24 iterations). Training step: batch 2, 12 iterations, RAFT sequence
 loss (gamma 0.8) against a random target on a random mask, gradients, AdamW (lr 4e-5, wd 1e-4,
 eps 1e-8) with global-norm clipping 1.0, batch-norm statistics updated. Inputs are random; the
-time does not depend on values. Prints one markdown table row per (size, mode) as soon as it is measured.
+time does not depend on values. ``--config`` takes the network of an experiment TOML (its [model]
+section) instead of the release's; ``--widths`` measures each listed ``encoder_widths`` in turn.
+Prints one markdown table row per (size, widths, mode) as soon as it is measured, with the ratio
+of its step time to the first widths' in this run.
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ def _timed(fn, args, repeats):
     return compile_s, statistics.median(times), out
 
 
-def bench(size, args):
+def bench(size, args, widths=None, baseline=None):
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -65,8 +71,20 @@ def bench(size, args):
     except ImportError:  # pragma: no cover - standalone use of the models package
         loss_of = _sequence_loss
 
+    import dataclasses
+
     h, w = size
-    cfg = RAFTConfig(oam=args.oam, image_size=(h, w), remat=args.remat)
+    if args.config:
+        from evloc_jax.config import load_config, model_config
+
+        cfg = dataclasses.replace(model_config(load_config(args.config)), image_size=(h, w),
+                                  remat=args.remat)
+    else:
+        cfg = RAFTConfig(oam=args.oam, image_size=(h, w), remat=args.remat)
+    if widths is not None:
+        cfg = dataclasses.replace(cfg, encoder_widths=tuple(widths))
+    label = f"{h}x{w} {'/'.join(map(str, cfg.encoder_widths))}"
+    baseline = {} if baseline is None else baseline
     model = EventDepthRAFT(cfg)
     variables = init_variables(model, jax.random.PRNGKey(0))
     n_params = count_params(variables)
@@ -77,7 +95,8 @@ def bench(size, args):
     e1 = jnp.asarray(rng.uniform(size=(1, h, w, cfg.event_channels)), jnp.float32)
     fwd = jax.jit(lambda v, d, e: model.apply(v, d, e, iters=args.test_iters).flow_up[-1])
     c, m, _ = _timed(fwd, (variables, d1, e1), args.repeats)
-    rows.append((f"{h}x{w}", f"forward b1 it{args.test_iters}", n_params, c, m))
+    rows.append((label, f"forward b1 it{args.test_iters}", n_params, c, m,
+                 m / baseline.setdefault((size, "fwd"), m)))
     _print_row(rows[-1])
 
     b = args.train_batch
@@ -104,14 +123,15 @@ def bench(size, args):
     train = jax.jit(step)
     c, m, out = _timed(train, (params, bstats, opt_state, jax.random.PRNGKey(1)), args.repeats)
     assert np.isfinite(float(out[-1]))
-    rows.append((f"{h}x{w}", f"train b{b} it{args.train_iters}", n_params, c, m))
+    rows.append((label, f"train b{b} it{args.train_iters}", n_params, c, m,
+                 m / baseline.setdefault((size, "train"), m)))
     _print_row(rows[-1])
     return rows
 
 
 def _print_row(row) -> None:
-    size, mode, n, c, m = row
-    print(f"| {size} | {mode} | {n:,} | {c:.1f} | {m:.3f} |", flush=True)
+    size, mode, n, c, m, ratio = row
+    print(f"| {size} | {mode} | {n:,} | {c:.1f} | {m:.3f} | {ratio:.2f} |", flush=True)
 
 
 def main(argv=None) -> int:
@@ -124,7 +144,13 @@ def main(argv=None) -> int:
     p.add_argument("--train-iters", type=int, default=12)
     p.add_argument("--train-batch", type=int, default=2)
     p.add_argument("--sizes", default=None, help="e.g. 600x960,256x320 (default: both, --small: 256x320)")
+    p.add_argument("--config", default=None, help="experiment TOML whose [model] is measured")
+    p.add_argument("--widths", nargs="+", default=None,
+                   help="encoder stage widths to compare, e.g. 64,96,128 32,48,64 (first = baseline)")
     args = p.parse_args(argv)
+    variants = [None] if not args.widths else [tuple(int(v) for v in x.split(",")) for x in args.widths]
+    if any(v is not None and (len(v) != 3 or min(v) < 1) for v in variants):
+        p.error("--widths takes three positive ints per variant, e.g. 32,48,64")
     import jax
 
     sizes = [(256, 320)] if args.small else [(600, 960), (256, 320)]
@@ -132,10 +158,12 @@ def main(argv=None) -> int:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__},"
           f" oam={args.oam}, remat={args.remat}, repeats={args.repeats}")
-    print("| size | mode | params | compile s | median step s |")
-    print("|---|---|---|---|---|", flush=True)
+    print("| size, widths | mode | params | compile s | median step s | ratio |")
+    print("|---|---|---|---|---|---|", flush=True)
+    baseline: dict = {}
     for size in sizes:
-        bench(size, args)
+        for widths in variants:
+            bench(size, args, widths, baseline)
     return 0
 
 

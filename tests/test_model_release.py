@@ -209,3 +209,33 @@ def inferred_config(cfg):
     import dataclasses
 
     return dataclasses.replace(cfg, iters=RAFTConfig().iters, image_size=RAFTConfig().image_size)
+
+
+def test_narrow_encoders_round_trip(tmp_path):
+    """encoder_widths: every conv of the three encoders has the stage's channels (counted from
+    the exported keys against the stage layout), and release.load infers the widths back and gives
+    the same flow."""
+    cfg = RAFTConfig(feature_dim=32, hidden_dim=16, context_dim=16, corr_levels=2,
+                     context_norm="instance", encoder_widths=(16, 24, 40))
+    model = EventDepthRAFT(cfg)
+    v = init_variables(model, jax.random.PRNGKey(5))
+    path = tmp_path / "narrow.pth"
+    release.export(path, v, cfg)
+    sd = release.read_state_dict(path)
+    for enc in ("fnet_lidar", "fnet_event", "cnet"):
+        assert sd[f"{enc}.conv1.weight"].shape[0] == 16
+        for layer, width in ((1, 16), (2, 24), (3, 40)):
+            for block in (0, 1):
+                for conv in ("conv1", "conv2"):
+                    assert sd[f"{enc}.layer{layer}.{block}.{conv}.weight"].shape[0] == width
+        assert sd[f"{enc}.layer2.0.conv1.weight"].shape[1] == 16  # input: the previous stage
+        assert sd[f"{enc}.conv2.weight"].shape[1] == 40
+    model2, v2 = release.load(path)
+    assert model2.config.encoder_widths == (16, 24, 40) and model2.config == inferred_config(cfg)
+    rng = np.random.default_rng(2)
+    d = jnp.asarray(rng.uniform(size=(1, 32, 32, 1)), jnp.float32)
+    e = jnp.asarray(rng.uniform(size=(1, 32, 32, 2)), jnp.float32)
+    np.testing.assert_array_equal(np.asarray(model.apply(v, d, e, iters=2).flow_up),
+                                  np.asarray(model2.apply(v2, d, e, iters=2).flow_up))
+    with pytest.raises(ValueError, match="encoder_widths"):
+        RAFTConfig(encoder_widths=(16, 24))

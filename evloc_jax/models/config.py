@@ -30,6 +30,9 @@ class RAFTConfig:
     context_norm: "batch" (the release's context encoder) or "instance" (per-sample, no
         parameters: no train/test gap from batch statistics; docs/results.md says why the
         small synthetic model uses it).
+    encoder_widths: channels of the three encoder stages (1/2, 1/4, 1/8 resolution), all three
+        encoders; (64, 96, 128) is RAFT's and the release's. Narrower stages cut the encoders'
+        cost, which dominates a small model's step (an extension for CPU budgets).
     """
 
     event_channels: int = 2
@@ -46,6 +49,7 @@ class RAFTConfig:
     oam_warp: str = "release"
     remat: bool = False
     context_norm: str = "batch"
+    encoder_widths: tuple[int, int, int] = (64, 96, 128)
 
     def __post_init__(self):
         ints = ("event_channels", "feature_dim", "hidden_dim", "context_dim", "corr_levels",
@@ -63,6 +67,11 @@ class RAFTConfig:
             raise ValueError(
                 f"RAFTConfig.image_size must be (H, W), multiples of 8, got {self.image_size!r}")
         object.__setattr__(self, "image_size", size)
+        widths = tuple(self.encoder_widths)
+        if len(widths) != 3 or any(not isinstance(w, int) or isinstance(w, bool) or w < 1 for w in widths):
+            raise ValueError(f"RAFTConfig.encoder_widths must be three positive ints (1/2, 1/4, 1/8 "
+                             f"resolution stages), got {self.encoder_widths!r}")
+        object.__setattr__(self, "encoder_widths", widths)
         if self.context_norm not in ("batch", "instance"):
             raise ValueError(f"RAFTConfig.context_norm must be 'batch' or 'instance', got "
                              f"{self.context_norm!r}")

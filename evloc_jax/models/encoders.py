@@ -1,7 +1,8 @@
 """RAFT's basic encoder (SPEC 8), used as the two feature encoders and the context encoder.
 
 Layout, input (B, H, W, Cin) -> output (B, H/8, W/8, out_dim):
-conv 7x7 s2 -> 64, norm, ReLU; residual blocks 64, 64; 96 (s2), 96; 128 (s2), 128; conv 1x1.
+conv 7x7 s2 -> 64, norm, ReLU; residual blocks 64, 64; 96 (s2), 96; 128 (s2), 128; conv 1x1
+(the stage widths 64 / 96 / 128 are ``widths``; RAFT's and the release's are these).
 Feature encoders use instance norm without affine (no parameters); the context encoder uses
 batch norm. Module names follow the release's state_dict (``layer2_0`` = ``layer2.0``,
 ``downsample_0`` = ``downsample.0``; the shortcut's norm is ``norm3``, which the release also
@@ -53,12 +54,14 @@ class BasicEncoder(nn.Module):
     out_dim: int = 256
     norm: str = "instance"
     dropout: float = 0.0
+    widths: tuple[int, int, int] = (64, 96, 128)  # stage channels at 1/2, 1/4, 1/8 (RAFT's)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        x = Conv2d(64, 7, 2, 3, "kaiming_out", name="conv1")(x)
+        w2, w4, w8 = self.widths
+        x = Conv2d(w2, 7, 2, 3, "kaiming_out", name="conv1")(x)
         x = nn.relu(norm_layer(self.norm, "norm1")(x, train))
-        for i, (dim, stride) in enumerate(((64, 1), (96, 2), (128, 2)), start=1):
+        for i, (dim, stride) in enumerate(((w2, 1), (w4, 2), (w8, 2)), start=1):
             x = ResidualBlock(dim, stride, self.norm, name=f"layer{i}_0")(x, train)
             x = ResidualBlock(dim, 1, self.norm, name=f"layer{i}_1")(x, train)
         x = Conv2d(self.out_dim, 1, 1, 0, "kaiming_out", name="conv2")(x)

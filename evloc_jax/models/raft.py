@@ -99,12 +99,13 @@ class EventDepthRAFT(nn.Module):
         depth = 2.0 * depth.astype(jnp.float32) - 1.0
         events = 2.0 * events.astype(jnp.float32) - 1.0
 
-        fmap1 = BasicEncoder(cfg.feature_dim, "instance", cfg.dropout, name="fnet_lidar")(depth, train)
-        fmap2 = BasicEncoder(cfg.feature_dim, "instance", cfg.dropout, name="fnet_event")(events, train)
+        widths = cfg.encoder_widths
+        fmap1 = BasicEncoder(cfg.feature_dim, "instance", cfg.dropout, widths, name="fnet_lidar")(depth, train)
+        fmap2 = BasicEncoder(cfg.feature_dim, "instance", cfg.dropout, widths, name="fnet_event")(events, train)
         pyramid = build_pyramid(correlation_volume(fmap1, fmap2), cfg.corr_levels)
 
-        ctx = BasicEncoder(cfg.hidden_dim + cfg.context_dim, cfg.context_norm, cfg.dropout, name="cnet")(
-            depth, train)
+        ctx = BasicEncoder(cfg.hidden_dim + cfg.context_dim, cfg.context_norm, cfg.dropout, widths,
+                           name="cnet")(depth, train)
         net = jnp.tanh(ctx[..., : cfg.hidden_dim])
         inp = nn.relu(ctx[..., cfg.hidden_dim:])
 
