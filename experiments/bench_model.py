@@ -106,7 +106,7 @@ def bench(size, args, widths=None, baseline=None):
     mask = jnp.asarray(rng.uniform(size=(b, h, w)) < 0.3)
     tx = optax.chain(optax.clip_by_global_norm(1.0),
                      optax.adamw(4e-5, eps=1e-8, weight_decay=1e-4))
-    params, bstats = variables["params"], variables["batch_stats"]
+    params, bstats = variables["params"], variables.get("batch_stats", {})
     opt_state = tx.init(params)
 
     def step(params, bstats, opt_state, key):
