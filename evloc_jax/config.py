@@ -187,6 +187,11 @@ def _build_section(cls: type, values: dict, section: str, source: str):
     return cls(**kwargs)
 
 
+def _is_crop(crop) -> bool:
+    """(H, W): two positive multiples of 8 pixels (the network's 1/8 grid)."""
+    return len(crop) == 2 and all(v > 0 and v % 8 == 0 for v in crop)
+
+
 def _validate(cfg: Config, source: str) -> None:
     for key, allowed in CHOICES.items():
         section, name = key.split(".")
@@ -202,12 +207,10 @@ def _validate(cfg: Config, source: str) -> None:
             f"{source}: model.event_channels = {cfg.model.event_channels} but representation "
             f"{cfg.data.representation!r} has {channels} channels; set model.event_channels = {channels}"
         )
-    h, w = cfg.data.crop
-    if h % 8 or w % 8 or h <= 0 or w <= 0:
+    if not _is_crop(cfg.data.crop):
         raise ValueError(f"{source}: data.crop = {list(cfg.data.crop)} must be positive multiples of 8")
     if cfg.eval.crop:
-        eh, ew = (tuple(cfg.eval.crop) + (0, 0))[:2]
-        if len(cfg.eval.crop) != 2 or eh % 8 or ew % 8 or eh <= 0 or ew <= 0:
+        if not _is_crop(cfg.eval.crop):
             raise ValueError(f"{source}: eval.crop = {list(cfg.eval.crop)} must be [] (data.crop) "
                              "or two positive multiples of 8, [H, W]")
         if cfg.model.oam and tuple(cfg.eval.crop) != tuple(cfg.data.crop):
@@ -345,15 +348,15 @@ def model_config(cfg: Config):
     return RAFTConfig(**kwargs)
 
 
-__all__ = [
-    "Config", "DataConfig", "ModelConfig", "TrainConfig", "EvalConfig", "REPRESENTATION_CHANNELS",
-    "load_config", "config_from_dict", "config_to_dict", "save_config", "read_saved_config",
-    "diff_configs", "model_config",
-]
-
-
-def test_config(cfg: Config) -> Config:
+def evaluation_config(cfg: Config) -> Config:
     """``cfg`` as the pose evaluation uses it: ``data.crop`` replaced by ``eval.crop`` when set."""
     if not cfg.eval.crop or tuple(cfg.eval.crop) == tuple(cfg.data.crop):
         return cfg
     return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, crop=tuple(cfg.eval.crop)))
+
+
+__all__ = [
+    "Config", "DataConfig", "ModelConfig", "TrainConfig", "EvalConfig", "REPRESENTATION_CHANNELS",
+    "load_config", "config_from_dict", "config_to_dict", "save_config", "read_saved_config",
+    "diff_configs", "model_config", "evaluation_config",
+]

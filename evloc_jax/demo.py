@@ -82,13 +82,14 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
     import time
 
+    from evloc_jax.config import evaluation_config
     from evloc_jax.pose.evaluate import evaluate, model_predictor
     from evloc_jax.pose.weights import load_model, resolve_config
 
     start = time.time()
     ckpt = check_checkpoint(args.ckpt)
     cfg = resolve_config(ckpt, args.config)
-    crop = tuple(cfg.eval.crop or cfg.data.crop)  # the test crop (evaluate uses eval.crop when set)
+    crop = tuple(evaluation_config(cfg).data.crop)  # the crop that evaluate tests on
     if crop[0] > args.height or crop[1] > args.width:
         raise ValueError(f"the checkpoint's crop {crop[0]}x{crop[1]} does not fit the simulated "
                          f"{args.height}x{args.width} image: raise --height/--width")

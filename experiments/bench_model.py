@@ -56,6 +56,8 @@ def _timed(fn, args, repeats):
 
 
 def bench(size, args, widths=None, baseline=None):
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -70,8 +72,6 @@ def bench(size, args, widths=None, baseline=None):
             return sequence_loss(preds, target, mask, 0.8)[0]
     except ImportError:  # pragma: no cover - standalone use of the models package
         loss_of = _sequence_loss
-
-    import dataclasses
 
     h, w = size
     if args.config:

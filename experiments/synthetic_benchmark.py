@@ -7,9 +7,9 @@
    seeds 0..59, the validation scene seed 60, held-out test scenes seeds 100, 101);
 2. trains with the project's command, ``evloc train --config configs/synthetic_small.toml --set
    data.root=DIR`` (3 epochs, ~90 min on 2 cores; skipped when ``--ckpt`` is given or the run
-   folder already has checkpoints), and exports the weights as a float16 release-layout ``.pth`` (``--export``, default
-   ``evloc_jax/assets/demo_small.pth``, with the config
-   copied beside it as ``demo_small.toml``; through ``models.release``), which is what is evaluated;
+   folder already has checkpoints), and exports the weights as a float16 release-layout ``.pth``
+   (``--export``, default ``evloc_jax/assets/demo_small.pth``, with the config copied beside it
+   as ``demo_small.toml``; through ``models.release``), which is what is evaluated;
 3. evaluates (SPEC 10, 11) on each held-out sequence, left camera, with the fixed perturbation CSV
    ``experiments/perturbations/<seq>_left.csv`` (+-5 deg, +-0.5 m, |z| <= 0.1 m, perturbation
    seeds 0 and 1, generated once), and prints the SPEC 11 table per sequence and over both, the

@@ -372,7 +372,7 @@ def test_eval_crop_tests_on_a_wider_view_than_training(tiny_set):
     centred crop, and the oracle is still exact there (the crop's intrinsics follow the crop)."""
     import dataclasses
 
-    from evloc_jax.config import config_from_dict, test_config
+    from evloc_jax.config import config_from_dict, evaluation_config
     from evloc_jax.pose.evaluate import evaluate
 
     cfg = tiny_set["cfg"]
@@ -386,7 +386,7 @@ def test_eval_crop_tests_on_a_wider_view_than_training(tiny_set):
     evaluate(small, predict, overlays=0, progress=False, limit=2)
     assert set(seen) == {(H - 16, W - 16)}
     wide = dataclasses.replace(small, eval=dataclasses.replace(small.eval, crop=(H, W)))
-    assert test_config(wide).data.crop == (H, W) and test_config(small) is small
+    assert evaluation_config(wide).data.crop == (H, W) and evaluation_config(small) is small
     seen.clear()
     res = evaluate(wide, predict, overlays=0, progress=False)
     assert set(seen) == {(H, W)}

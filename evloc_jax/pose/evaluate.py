@@ -8,8 +8,8 @@
 
 The test split is ``data.SampleSource(cfg.data, "test")`` (test sequence, test camera, the
 ``margin`` poses skipped at both ends, row k of the test perturbation CSV for sample k, centred
-crop, or ``eval.crop`` when set) read in order through ``data.pipeline.Loader`` in batches of ``data.batch_size``; the last
-batch is padded to the same shape so the network compiles once. ``predict(batch) -> (B, H, W, 2)``
+crop, or ``eval.crop`` when set) read in order through ``data.pipeline.Loader`` in batches of
+``data.batch_size``; the last batch is padded to the same shape so the network compiles once. ``predict(batch) -> (B, H, W, 2)``
 is any flow predictor: ``model_predictor`` wraps a network (jitted, the last of ``iters``
 iterations); a test passes an oracle that returns the target flow.
 
@@ -120,12 +120,12 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
     """
     from tqdm import tqdm
 
-    from evloc_jax.config import test_config
+    from evloc_jax.config import evaluation_config
     from evloc_jax.data.pipeline import Loader
     from evloc_jax.data.samples import SampleSource
     from evloc_jax.pose.errors import METRICS
 
-    cfg = test_config(cfg)  # eval.crop, when set, replaces data.crop
+    cfg = evaluation_config(cfg)  # eval.crop, when set, replaces data.crop
     metric = cfg.eval.metric if metric is None else metric
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")

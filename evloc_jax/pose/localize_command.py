@@ -133,6 +133,7 @@ def _event_input(args, cfg):
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from evloc_jax.config import evaluation_config
     from evloc_jax.data import augment
     from evloc_jax.data.samples import assemble
     from evloc_jax.pose.localize import localize
@@ -146,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
     if intr is None:
         raise ValueError("pass --intrinsics fx,fy,cx,cy (pixels, full image)")
     crop = (tuple(int(v) for v in _floats(args.crop, 2, "--crop")) if args.crop
-            else tuple(cfg.eval.crop or cfg.data.crop))
+            else tuple(evaluation_config(cfg).data.crop))
     h, w = frame.shape[:2]
     if crop[0] > h or crop[1] > w:
         raise ValueError(f"crop {crop[0]}x{crop[1]} is larger than the {h}x{w} image: pass --crop H,W")
