@@ -99,7 +99,7 @@ class TrainConfig:
     keep: int = 3  # latest checkpoints kept
     val_every: int = 1  # epochs between validations
     log_every: int = 50  # steps between metric lines
-    init_from: str = ""  # checkpoint directory to initialise params from (fine-tuning)
+    init_from: str = ""  # fine-tuning: a run's checkpoints/ (best, else latest) or its latest/
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,9 @@ def test_save_restore_keeps_n_and_the_best(tmp_path, state):
     assert int(best.step) == 2 and extra["epe"] == 0.5
     params, stats = load_weights(tmp_path, state.params, state.batch_stats)
     assert leaves_equal(params, bumped(state, 2).params)  # best wins over latest
+    # naming the latest/ folder itself starts from where the run stopped
+    params, _ = load_weights(tmp_path / "latest", state.params, state.batch_stats)
+    assert leaves_equal(params, bumped(state, 3).params)
 
 
 def test_no_checkpoint_gives_none(tmp_path, state):

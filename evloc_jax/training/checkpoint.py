@@ -158,14 +158,19 @@ def _merge_modules(want: dict, got: dict, where) -> tuple[dict, list[str]]:
 def load_weights(path: str | Path, params, batch_stats):
     """Params and batch_stats of the best (else latest) checkpoint under ``path`` (fine-tuning).
 
+    path: a run's ``checkpoints`` folder (its ``best``, else its ``latest``), or one of those two
+    folders itself (its newest readable step: ``.../checkpoints/latest`` starts from where a run
+    stopped rather than from its best validation).
     params, batch_stats: templates of the current model (fresh initialisation). Every module of
     the checkpoint must exist in the model with the same shapes; modules of the model that the
     checkpoint lacks (e.g. the OAM's ``offset_head`` when fine-tuning a plain RAFT with the OAM)
     keep their initialisation, with a ``FreshModulesWarning`` naming them.
     """
     path = Path(path)
-    for which in ("best", "latest"):
-        folder = path / which
+    folders = [path / "best", path / "latest"]
+    if not any(f.is_dir() for f in folders):
+        folders = [path]  # a best/ or latest/ folder itself
+    for folder in folders:
         if not folder.is_dir():
             continue
         manager = _manager(folder, 1, best=False)
@@ -188,5 +193,5 @@ def load_weights(path: str | Path, params, batch_stats):
                               "the checkpoint and keep their fresh initialisation",
                               FreshModulesWarning, stacklevel=2)
             return new_params, new_stats
-    raise FileNotFoundError(f"train.init_from = {path}: no readable checkpoint under {path}/best "
-                            f"or {path}/latest")
+    raise FileNotFoundError(f"train.init_from = {path}: no readable checkpoint under {path}/best, "
+                            f"{path}/latest or {path} itself")
