@@ -1,0 +1,140 @@
+"""How good must the flow be? PnP on the validation scene with the network's flow and with
+corrupted copies of the target flow (docs/results.md).
+
+    python experiments/pnp_sensitivity.py --ckpt runs/synthetic_small --data data/synthetic \
+        [--set "data.cache_dir='DIR'"] [--threshold 8] [--noise 4 8] [--scale 0.8] [--cell 8 32]
+
+Rows, each evaluated like ``evloc evaluate`` on ``data.test_sequence`` (for ``synthetic_small``:
+synth_val_0, never the held-out test scenes) with the PnP threshold ``--threshold``:
+  model            the network's flow (``eval.iters`` iterations);
+  target           the target flow itself: exact where supervised, 0 at the other depth pixels;
+  ... on supervised pixels   the same predictor, but PnP sees only the pixels with a target
+                   (the depth input is cleared elsewhere after the flow is predicted);
+  target x s       the target shrunk by ``--scale`` (an under-confident network);
+  target + N(0, s) the target plus Gaussian noise of s px per component (``--noise``), seed 0,
+                   independent per pixel;
+  ... smooth, cell c   the same noise drawn on a grid of c x c px cells and bilinearly upsampled
+                   (``--cell``): errors correlated over ~c px, like a network's coarse flow.
+Comparing the model's row with corrupted targets of the same EPE tells which kind of error the
+model makes, and what EPE a network must reach before PnP localises.
+Also printed: the model's mean EPE on supervised pixels, its least-squares scale k against the
+target (pred ~ k target) and the EPE left after that scale.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def on_supervised_pixels(predict):
+    """``predict`` whose batch has its depth input cleared where there is no target, after the
+    flow is predicted (``evaluate`` solves PnP on ``batch["depth"]`` after calling ``predict``)."""
+    import numpy as np
+
+    def wrapped(batch):
+        flow = predict(batch)
+        mask = batch["mask"].astype(bool).reshape(batch["depth"].shape[:3])
+        batch["depth"] = np.where(mask[..., None], batch["depth"], 0).astype(batch["depth"].dtype)
+        return flow
+    return wrapped
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--ckpt", required=True, help="run folder or .pth")
+    p.add_argument("--config", default=str(ROOT / "configs" / "synthetic_small.toml"))
+    p.add_argument("--data", default="data/synthetic", help="folder of the simulated sequences")
+    p.add_argument("--threshold", type=float, default=8.0, help="PnP max reprojection error, px")
+    p.add_argument("--noise", type=float, nargs="*", default=[4.0, 8.0], help="sigmas, px")
+    p.add_argument("--scale", type=float, nargs="*", default=[0.8])
+    p.add_argument("--cell", type=int, nargs="*", default=[8, 32], help="smooth-noise cells, px")
+    p.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
+    a = p.parse_args()
+    if a.threshold <= 0 or any(c < 1 for c in a.cell):
+        p.error("--threshold must be > 0 pixels and --cell >= 1")
+
+    import numpy as np
+
+    from evloc_jax.config import load_config
+    from evloc_jax.pose.evaluate import evaluate, model_predictor
+    from evloc_jax.pose.pnp import PnPOptions
+    from evloc_jax.pose.weights import load_model
+
+    cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
+    cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, max_reproj_error=a.threshold))
+    model, variables = load_model(a.ckpt, cfg)
+    predict_once = model_predictor(model, variables, cfg.eval.iters)
+    memo: dict = {}
+
+    def net(batch):  # the two model rows share one prediction per batch
+        import hashlib
+
+        key = hashlib.sha1(np.ascontiguousarray(batch["depth"]).tobytes()).hexdigest()
+        if key not in memo:
+            memo[key] = predict_once(batch)
+        return memo[key]
+    sums = np.zeros(3)  # EPE, k, EPE after the scale k (sums over samples)
+    count = [0]
+
+    def model_flow(batch):
+        flow = net(batch)
+        mask = batch["mask"].astype(bool).reshape(flow.shape[:3])
+        for f, t, m in zip(flow, batch["flow"], mask):
+            if m.sum() < 10:
+                continue
+            pred, target = f[m], t[m]
+            k = float((pred * target).sum() / (target * target).sum())
+            sums[:] += (np.linalg.norm(pred - target, axis=1).mean(), k,
+                        np.linalg.norm(pred - k * target, axis=1).mean())
+            count[0] += 1
+        return flow
+
+    rng = np.random.default_rng(0)
+
+    def smooth_noise(shape, sigma, cell):
+        import cv2
+
+        b, h, w, _ = shape
+        coarse = rng.normal(0, sigma, (b, -(-h // cell), -(-w // cell), 2)).astype(np.float32)
+        return np.stack([np.stack([cv2.resize(c[..., k], (w, h), interpolation=cv2.INTER_LINEAR)
+                                   for k in range(2)], -1) for c in coarse])
+
+    rows = [("model", model_flow), ("model on supervised pixels", on_supervised_pixels(net)),
+            ("target", lambda b: b["flow"]),
+            ("target on supervised pixels", on_supervised_pixels(lambda b: b["flow"]))]
+
+    def noisy(sigma, cell=None):
+        if cell is None:
+            return lambda b: b["flow"] + rng.normal(0, sigma, b["flow"].shape).astype(np.float32)
+        return lambda b: b["flow"] + smooth_noise(b["flow"].shape, sigma, cell)
+
+    rows += [(f"target x {s:g} on supervised pixels",
+              on_supervised_pixels(lambda b, s=s: b["flow"] * s)) for s in a.scale]
+    rows += [(f"target + N(0, {s:g}) on supervised pixels", on_supervised_pixels(noisy(s)))
+             for s in a.noise]
+    rows += [(f"target + N(0, {s:g}) smooth, cell {c}", on_supervised_pixels(noisy(s, c)))
+             for c in a.cell for s in a.noise]
+    print(f"validation: {cfg.data.test_sequence}, weights {a.ckpt}, PnP threshold {a.threshold:g} px, "
+          f"{cfg.eval.iters} iterations")
+    print(f"{'flow':44s} {'t ratio':>7} {'r ratio':>7} {'outl.':>5} {'EPE':>6}")
+    for name, predict in rows:
+        s = evaluate(cfg, predict, progress=False, overlays=0,
+                     pnp_options=PnPOptions(max_reproj_error=a.threshold)).summary
+        i_, r_ = s["initial"], s["refined"]
+        print(f"{name:44s} {r_['t_median_cm'] / i_['t_median_cm']:>7.3f} "
+              f"{r_['r_median_deg'] / i_['r_median_deg']:>7.3f} {s['outliers']:>5d} {s['epe_px']:>6.2f}",
+              flush=True)
+    epe, k, after = sums / max(count[0], 1)
+    print(f"model on supervised pixels: EPE {epe:.2f} px, scale k {k:.3f}, "
+          f"EPE after the scale {after:.2f} px")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
