@@ -4,7 +4,8 @@
 
 Every sequence is written once (an existing one is kept). Scenes come from the simulator's seed:
 training seeds 0..59 (0..5: 4 s, 6..59: 2 s), held-out test seeds 100, 101 (different rooms, objects, textures and
-flights), and the biased-label training sequences reuse seeds 0, 1 with a random label offset per
+flights), 240 more training scenes synth_train_60..299 (seeds 1000..1239, 2 s; group ``more``:
+the networks of 60 scenes do worse on the test scenes than on validation), and the biased-label training sequences reuse seeds 0, 1 with a random label offset per
 pose (up to 1 deg / 5 cm: the simulator's ground-truth offset knob), so their events are those of
 train_0/1 and only the labels differ.
 
@@ -29,11 +30,13 @@ BIAS = dict(gt_offset_deg=1.0, gt_offset_m=0.05)
 SEQUENCES = {
     **{f"synth_train_{k}": (k, 4.0, True, {}) for k in range(6)},
     **{f"synth_train_{k}": (k, 2.0, True, {}) for k in range(6, 60)},
+    **{f"synth_train_{k}": (940 + k, 2.0, True, {}) for k in range(60, 300)},
     **{f"synth_test_{k}": (100 + k, 3.0, False, {}) for k in range(2)},
     "synth_val_0": (60, 3.0, False, {}),
     **{f"synth_biased_{k}": (k, 4.0, True, BIAS) for k in range(2)},
 }
 GROUPS = {"train": [f"synth_train_{k}" for k in range(60)],
+          "more": [f"synth_train_{k}" for k in range(60, 300)],
           "test": [f"synth_test_{k}" for k in range(2)],
           "val": ["synth_val_0"],
           "biased": [f"synth_biased_{k}" for k in range(2)]}
@@ -63,7 +66,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="data/synthetic", help="folder of the sequences")
     p.add_argument("--only", default="test,val,train,biased",
-                   help="groups: train, test, val, biased")
+                   help="groups: train, test, val, biased, more (not in the default)")
     a = p.parse_args()
     names = [n for g in a.only.split(",") for n in GROUPS[g.strip()]]
     simulate(a.out, names)

@@ -1,0 +1,27 @@
+"""The benchmark's scenes (experiments/synthetic_data.py): a network must never have trained on
+the scene it is validated, tested or demonstrated on. A seed fixes the whole scene (room,
+objects, textures, flight), so the seeds of training sequences must be disjoint from the others'."""
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_training_seeds_are_disjoint_from_validation_test_and_demo():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    try:
+        import synthetic_data as sd
+    finally:
+        sys.path.remove(str(ROOT / "experiments"))
+    from evloc_jax.cli import build_parser
+
+    demo_seed = build_parser().parse_args(["demo"]).seed
+    seed = {name: sd.SEQUENCES[name][0] for name in sd.SEQUENCES}
+    train = {seed[n] for n in sd.GROUPS["train"] + sd.GROUPS["more"]}
+    held_out = {seed[n] for n in sd.GROUPS["val"] + sd.GROUPS["test"]} | {demo_seed}
+    assert len(sd.GROUPS["train"] + sd.GROUPS["more"]) == 300
+    assert len(train) == 300, "two training sequences share a scene"
+    assert not train & held_out, sorted(train & held_out)
+    # the biased-label sequences are training scenes with offset labels, by design
+    assert {seed[n] for n in sd.GROUPS["biased"]} <= train
