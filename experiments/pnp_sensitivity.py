@@ -62,23 +62,14 @@ def main() -> int:
     import numpy as np
 
     from evloc_jax.config import load_config
-    from evloc_jax.pose.evaluate import evaluate, model_predictor
+    from evloc_jax.pose.evaluate import evaluate, memoised, model_predictor
     from evloc_jax.pose.pnp import PnPOptions
     from evloc_jax.pose.weights import load_model
 
     cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
     cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, max_reproj_error=a.threshold))
     model, variables = load_model(a.ckpt, cfg)
-    predict_once = model_predictor(model, variables, cfg.eval.iters)
-    memo: dict = {}
-
-    def net(batch):  # the two model rows share one prediction per batch
-        import hashlib
-
-        key = hashlib.sha1(np.ascontiguousarray(batch["depth"]).tobytes()).hexdigest()
-        if key not in memo:
-            memo[key] = predict_once(batch)
-        return memo[key]
+    net = memoised(model_predictor(model, variables, cfg.eval.iters))  # shared by the model rows
     sums = np.zeros(3)  # EPE, k, EPE after the scale k (sums over samples)
     count = [0]
 

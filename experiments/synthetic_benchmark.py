@@ -6,7 +6,7 @@
 1. simulates the sequences of ``experiments/synthetic_data.py`` that are missing (training scenes
    seeds 0..59, the validation scene seed 60, held-out test scenes seeds 100, 101);
 2. trains with the project's command, ``evloc train --config configs/synthetic_small.toml --set
-   data.root=DIR`` (3 epochs, ~90 min on 2 cores; skipped when ``--ckpt`` is given or the run
+   data.root=DIR`` (3 epochs, ~50 min on 2 cores; skipped when ``--ckpt`` is given or the run
    folder already has checkpoints), and exports the weights as a float16 release-layout ``.pth``
    (``--export``, default ``evloc_jax/assets/demo_small.pth``, with the config copied beside it
    as ``demo_small.toml``; through ``models.release``), which is what is evaluated;

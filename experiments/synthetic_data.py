@@ -3,9 +3,10 @@
     python experiments/synthetic_data.py --out data/synthetic [--only train,test,biased]
 
 Every sequence is written once (an existing one is kept). Scenes come from the simulator's seed:
-training seeds 0..59 (0..5: 4 s, 6..59: 2 s), held-out test seeds 100, 101 (different rooms, objects, textures and
-flights), 240 more training scenes synth_train_60..299 (seeds 1000..1239, 2 s; group ``more``:
-the networks of 60 scenes do worse on the test scenes than on validation), and the biased-label training sequences reuse seeds 0, 1 with a random label offset per
+training seeds 0..59 (0..5: 4 s, 6..59: 2 s); held-out test seeds 100, 101 (different rooms,
+objects, textures and flights); 240 more training scenes synth_train_60..299 (seeds 1000..1239,
+2 s; group ``more``: the networks of 60 scenes do worse on the test scenes than on validation);
+and the biased-label training sequences, which reuse seeds 0, 1 with a random label offset per
 pose (up to 1 deg / 5 cm: the simulator's ground-truth offset knob), so their events are those of
 train_0/1 and only the labels differ.
 

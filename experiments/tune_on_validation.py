@@ -36,10 +36,8 @@ def main() -> int:
     if any(i < 1 for i in a.iters + a.passes) or any(t <= 0 for t in a.thresholds):
         p.error("--iters and --passes must be >= 1 and --thresholds > 0 pixels")
 
-    import numpy as np
-
     from evloc_jax.config import load_config
-    from evloc_jax.pose.evaluate import evaluate, model_predictor
+    from evloc_jax.pose.evaluate import evaluate, memoised, model_predictor
     from evloc_jax.pose.pnp import PnPOptions
     from evloc_jax.pose.weights import load_model
 
@@ -50,19 +48,9 @@ def main() -> int:
     header = (f"{'iters':>5} {'passes':>6} {'thr px':>6} {'init t':>7} {'ref t':>7} {'init r':>6} {'ref r':>6} "
               f"{'t ratio':>7} {'r ratio':>7} {'outl.':>5} {'EPE':>6}")
     print(header)
-    import hashlib
-
     best: dict = {}
     for iters in a.iters:
-        net = model_predictor(model, variables, iters)
-        memo: dict = {}
-
-        def predict(batch, net=net, memo=memo):
-            key = hashlib.sha1(np.ascontiguousarray(batch["depth"]).tobytes()).hexdigest()
-            if key not in memo:
-                memo[key] = net(batch)
-            return memo[key]
-
+        predict = memoised(model_predictor(model, variables, iters))
         for passes, thr in [(n, t) for n in a.passes for t in a.thresholds]:
             c = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, iters=iters, max_reproj_error=thr,
                                                                   passes=passes))

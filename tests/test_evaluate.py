@@ -396,3 +396,27 @@ def test_eval_crop_tests_on_a_wider_view_than_training(tiny_set):
     with pytest.raises(ValueError, match="the OAM's FC layer fixes the input size"):
         config_from_dict({"data": {"crop": [64, 96]}, "model": {"oam": True},
                           "eval": {"crop": [64, 128]}})
+
+
+def test_memoised_predicts_once_per_input_and_tells_inputs_apart():
+    from evloc_jax.pose.evaluate import memoised
+
+    calls = []
+
+    def predict(batch):
+        calls.append(1)
+        return batch["depth"] * 2 + batch["events"][..., :1]
+
+    cached = memoised(predict)
+    rng = np.random.default_rng(0)
+    a = {"depth": rng.random((2, 8, 8, 1), np.float32), "events": rng.random((2, 8, 8, 2), np.float32)}
+    first = cached(a)
+    again = cached({k: v.copy() for k, v in a.items()})  # equal content, other arrays
+    assert len(calls) == 1 and np.array_equal(first, again)
+    other_events = dict(a, events=a["events"] + 1)  # same depth, another event frame
+    np.testing.assert_array_equal(cached(other_events), predict(other_events))
+    other_depth = dict(a, depth=a["depth"] + 1)
+    np.testing.assert_array_equal(cached(other_depth), predict(other_depth))
+    assert len(calls) == 5  # the first input once; each new one once cached and once directly
+    cached(other_depth)
+    assert len(calls) == 5  # remembered

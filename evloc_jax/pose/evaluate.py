@@ -9,9 +9,10 @@
 The test split is ``data.SampleSource(cfg.data, "test")`` (test sequence, test camera, the
 ``margin`` poses skipped at both ends, row k of the test perturbation CSV for sample k, centred
 crop, or ``eval.crop`` when set) read in order through ``data.pipeline.Loader`` in batches of
-``data.batch_size``; the last batch is padded to the same shape so the network compiles once. ``predict(batch) -> (B, H, W, 2)``
-is any flow predictor: ``model_predictor`` wraps a network (jitted, the last of ``iters``
-iterations); a test passes an oracle that returns the target flow.
+``data.batch_size``; the last batch is padded to the same shape so the network compiles once.
+``predict(batch) -> (B, H, W, 2)`` is any flow predictor: ``model_predictor`` wraps a network
+(jitted, the last of ``iters`` iterations; ``memoised`` reuses its flows across evaluations); a
+test passes an oracle that returns the target flow.
 
 Per sample: PnP (``pnp.solve_pnp_batch`` on the depth input times ``max_depth``), the error of the
 initial pose (identity estimate) and of the refined one (``errors.pose_error``, "exact" or
@@ -77,6 +78,23 @@ def model_predictor(model, variables, iters: int) -> Callable[[dict], np.ndarray
         return predict_flow(model, variables, batch["depth"], batch["events"], iters=int(iters))
 
     return predict
+
+
+def memoised(predict: Callable[[dict], np.ndarray]) -> Callable[[dict], np.ndarray]:
+    """``predict`` computed once per input: a batch whose depth input and event frame equal an
+    earlier batch's gets the earlier flow (evaluating one network under several PnP settings)."""
+    import hashlib
+
+    memo: dict = {}
+
+    def cached(batch):
+        key = hashlib.sha1(np.ascontiguousarray(batch["depth"]).tobytes()
+                           + np.ascontiguousarray(batch["events"]).tobytes()).hexdigest()
+        if key not in memo:
+            memo[key] = predict(batch)
+        return memo[key]
+
+    return cached
 
 
 @functools.lru_cache(maxsize=None)
