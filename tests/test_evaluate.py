@@ -269,17 +269,47 @@ def test_load_model_orbax_and_pth(tiny_set, tiny_ckpt, tmp_path):
 
     path, _, variables = tiny_ckpt
     cfg = tiny_set["cfg"]
+    latest = path / "checkpoints" / "latest"
     assert checkpoint_config(path) == cfg and checkpoint_config(path / "checkpoints") == cfg
+    assert checkpoint_config(latest) == cfg
     same = lambda a, b: jax.tree.all(jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), y), a, b))
     for c in (cfg, None):
-        _, v = load_model(path, c)
-        assert same(v, variables)
+        for where in (path, latest):  # a run folder, or its checkpoints/latest itself
+            _, v = load_model(where, c)
+            assert same(v, variables)
     pth = tmp_path / "tiny.pth"
     release.export(pth, variables, model_config(cfg))
     model, v = load_model(pth, cfg)
     assert model.config.feature_dim == 32 and model.config.corr_radius == 2 and same(v, variables)
     with pytest.raises(FileNotFoundError, match="no best/ or latest/"):
         load_model(tmp_path, cfg)
+
+
+def test_average_weights_script(tiny_set, tmp_path):
+    """experiments/average_weights.py on two checkpoints: the .pth holds their mean."""
+    import subprocess
+    import sys
+
+    import jax
+
+    from evloc_jax.pose.weights import load_model
+
+    cfg = tiny_set["cfg"]
+    runs = [tmp_path / f"run{k}" for k in range(2)]
+    trees = [random_checkpoint(cfg, r, seed=k)[1] for k, r in enumerate(runs)]
+    out = tmp_path / "avg" / "mean.pth"
+    script = Path(__file__).resolve().parents[1] / "experiments" / "average_weights.py"
+    args = [sys.executable, str(script), "--config", str(tiny_set["toml"]), "--out", str(out)]
+    done = subprocess.run(args + [str(runs[0]), str(runs[1] / "checkpoints" / "latest")],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert out.with_suffix(".toml").read_text() == Path(tiny_set["toml"]).read_text()
+    _, v = load_model(out, cfg)
+    want = jax.tree.map(lambda a, b: (np.asarray(a, np.float64) + np.asarray(b)) / 2, *trees)
+    jax.tree.map(lambda g, w: np.testing.assert_allclose(np.asarray(g), w, rtol=1e-5, atol=1e-6),
+                 v, want)
+    bad = subprocess.run(args + [str(runs[0])], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "two or more" in bad.stderr
 
 
 def test_evaluate_command_with_a_tiny_network(tiny_set, tiny_ckpt, tmp_path, capsys):

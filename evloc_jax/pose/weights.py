@@ -7,7 +7,8 @@
 - an orbax checkpoint folder written by ``training.checkpoint.Checkpointer``: the run folder
   (``<workdir>``, holding ``checkpoints/``), its ``checkpoints`` folder, or any folder holding
   ``best/`` or ``latest/``. The best step is used when there is one, else the newest
-  (``training.checkpoint.load_weights``). The network configuration is ``cfg``'s, or the one the
+  (``training.checkpoint.load_weights``); naming ``checkpoints/latest`` (or ``best``) itself
+  uses that folder's newest step (where a run stopped). The network configuration is ``cfg``'s, or the one the
   checkpoint was written with (``checkpoint_config``).
 """
 
@@ -17,14 +18,18 @@ from pathlib import Path
 
 
 def checkpoint_root(path) -> Path:
-    """The folder holding ``best/`` and/or ``latest/`` for a run folder or checkpoint folder."""
+    """The folder holding ``best/`` and/or ``latest/`` for a run folder or checkpoint folder, or
+    a ``best/`` or ``latest/`` folder itself (one that holds numbered steps)."""
     path = Path(path)
+    if path.name in ("best", "latest") and _steps(path):
+        return path
     for candidate in (path, path / "checkpoints"):
         if (candidate / "best").is_dir() or (candidate / "latest").is_dir():
             return candidate
     raise FileNotFoundError(
         f"checkpoint {path}: no best/ or latest/ folder in it or in {path / 'checkpoints'}; give a "
-        "training run folder, its checkpoints/ folder, or a release .pth file")
+        "training run folder, its checkpoints/ folder (or checkpoints/latest), or a release .pth "
+        "file")
 
 
 def _steps(folder: Path) -> list[Path]:
@@ -46,8 +51,10 @@ def checkpoint_config(path):
     from evloc_jax.config import config_from_dict
 
     root = checkpoint_root(path)
-    for which in ("best", "latest"):
-        for step_dir in _steps(root / which):
+    folders = [root] if root.name in ("best", "latest") and _steps(root) else \
+        [root / "best", root / "latest"]
+    for folder in folders:
+        for step_dir in _steps(folder):
             try:
                 extra = ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(step_dir / "extra")
             except Exception:  # noqa: BLE001 - an unreadable step: try the next one
