@@ -10,9 +10,11 @@ and the biased-label training sequences, which reuse seeds 0, 1 with a random la
 pose (up to 1 deg / 5 cm: the simulator's ground-truth offset knob), so their events are those of
 train_0/1 and only the labels differ.
 
-Sensor 160 x 128 px (focal 128 px), 20 poses/s (windows of 100 ms overlap by half), flight speed
-0.5 m/s; renders are spaced at least 1 ms apart (crossings in between are interpolated linearly
-by the simulator), which is about 10x cheaper than the default 0.1 ms floor on textured scenes.
+Sensor 160 x 128 px (focal 128 px; ``--focal-ratio`` / ``--map-spacing`` change the camera and the
+map for trials such as the seventh session's focal 256 px), 20 poses/s (windows of 100 ms overlap
+by half), flight speed 0.5 m/s; renders are spaced at least 1 ms apart
+(crossings in between are interpolated linearly by the simulator), which is about 10x cheaper
+than the default 0.1 ms floor on textured scenes.
 """
 
 from __future__ import annotations
@@ -43,8 +45,9 @@ GROUPS = {"train": [f"synth_train_{k}" for k in range(60)],
           "biased": [f"synth_biased_{k}" for k in range(2)]}
 
 
-def simulate(out: str, names) -> None:
-    """Write the named sequences into ``out`` (kept when all three files exist)."""
+def simulate(out: str, names, sensor: dict | None = None) -> None:
+    """Write the named sequences into ``out`` (kept when all three files exist); ``sensor``
+    replaces fields of ``SMALL_SENSOR`` (e.g. ``focal_ratio``)."""
     from pathlib import Path
 
     from evloc_jax.data.synthetic.config import SimulationConfig
@@ -56,7 +59,8 @@ def simulate(out: str, names) -> None:
         if all(f.exists() for f in files):
             print(f"{name}: kept")
             continue
-        cfg = SimulationConfig(**SENSOR, duration=duration, right_camera=right, **extra)
+        cfg = SimulationConfig(**{**SENSOR, **(sensor or {})}, duration=duration,
+                               right_camera=right, **extra)
         t0, report = time.time(), {}
         simulate_sequence(out, name, cfg, seed, report=report)
         events = ", ".join(f"{c} {r['events']} events" for c, r in report.items())
@@ -68,9 +72,17 @@ def main() -> int:
     p.add_argument("--out", default="data/synthetic", help="folder of the sequences")
     p.add_argument("--only", default="test,val,train,biased",
                    help="groups: train, test, val, biased, more (not in the default)")
+    p.add_argument("--focal-ratio", type=float, default=SENSOR["focal_ratio"],
+                   help=f"focal length / width (default {SENSOR['focal_ratio']}: the shipped "
+                        "checkpoint's camera; 1.6: the seventh session's focal-256 trial)")
+    p.add_argument("--map-spacing", type=float, default=SENSOR["map_spacing"],
+                   help=f"LiDAR map point spacing, m (default {SENSOR['map_spacing']})")
     a = p.parse_args()
+    unknown = [g for g in a.only.split(",") if g.strip() not in GROUPS]
+    if unknown:
+        p.error(f"--only: unknown group(s) {', '.join(unknown)}; choose from {', '.join(GROUPS)}")
     names = [n for g in a.only.split(",") for n in GROUPS[g.strip()]]
-    simulate(a.out, names)
+    simulate(a.out, names, {"focal_ratio": a.focal_ratio, "map_spacing": a.map_spacing})
     return 0
 
 

@@ -25,3 +25,30 @@ def test_training_seeds_are_disjoint_from_validation_test_and_demo():
     assert not train & held_out, sorted(train & held_out)
     # the biased-label sequences are training scenes with offset labels, by design
     assert {seed[n] for n in sd.GROUPS["biased"]} <= train
+
+
+def test_sensor_flags_reach_the_simulator_and_bad_groups_fail(tmp_path, monkeypatch, capsys):
+    import pytest
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    try:
+        import synthetic_data as sd
+    finally:
+        sys.path.remove(str(ROOT / "experiments"))
+    from evloc_jax.data.synthetic import simulate as sim_module
+
+    seen = []
+    monkeypatch.setattr(sim_module, "simulate_sequence",
+                        lambda out, name, cfg, seed, report=None: seen.append((name, cfg, seed)))
+    monkeypatch.setattr(sys, "argv", ["synthetic_data.py", "--out", str(tmp_path), "--only", "val",
+                                      "--focal-ratio", "1.25", "--map-spacing", "0.05"])
+    assert sd.main() == 0
+    (name, cfg, seed), = seen
+    assert name == "synth_val_0" and seed == sd.SEQUENCES["synth_val_0"][0]
+    assert cfg.focal_ratio == 1.25 and cfg.map_spacing == 0.05
+    assert cfg.intrinsics[0] == 1.25 * cfg.width
+    assert cfg.width == sd.SENSOR["width"] and cfg.texture_contrast == sd.SENSOR["texture_contrast"]
+    monkeypatch.setattr(sys, "argv", ["synthetic_data.py", "--out", str(tmp_path), "--only", "vall"])
+    with pytest.raises(SystemExit) as exc:
+        sd.main()
+    assert exc.value.code == 2 and "unknown group(s) vall" in capsys.readouterr().err
