@@ -11,7 +11,7 @@ pose (up to 1 deg / 5 cm: the simulator's ground-truth offset knob), so their ev
 train_0/1 and only the labels differ.
 
 Sensor 160 x 128 px (focal 128 px; ``--focal-ratio`` / ``--map-spacing`` change the camera and the
-map for trials such as the seventh session's focal 256 px), 20 poses/s (windows of 100 ms overlap
+map for trials such as the sixth session's focal 256 px), 20 poses/s (windows of 100 ms overlap
 by half), flight speed 0.5 m/s; renders are spaced at least 1 ms apart
 (crossings in between are interpolated linearly by the simulator), which is about 10x cheaper
 than the default 0.1 ms floor on textured scenes.
@@ -74,7 +74,7 @@ def main() -> int:
                    help="groups: train, test, val, biased, more (not in the default)")
     p.add_argument("--focal-ratio", type=float, default=SENSOR["focal_ratio"],
                    help=f"focal length / width (default {SENSOR['focal_ratio']}: the shipped "
-                        "checkpoint's camera; 1.6: the seventh session's focal-256 trial)")
+                        "checkpoint's camera; 1.6: the sixth session's focal-256 trial)")
     p.add_argument("--map-spacing", type=float, default=SENSOR["map_spacing"],
                    help=f"LiDAR map point spacing, m (default {SENSOR['map_spacing']})")
     a = p.parse_args()

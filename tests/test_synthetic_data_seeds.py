@@ -48,7 +48,8 @@ def test_sensor_flags_reach_the_simulator_and_bad_groups_fail(tmp_path, monkeypa
     assert cfg.focal_ratio == 1.25 and cfg.map_spacing == 0.05
     assert cfg.intrinsics[0] == 1.25 * cfg.width
     assert cfg.width == sd.SENSOR["width"] and cfg.texture_contrast == sd.SENSOR["texture_contrast"]
-    monkeypatch.setattr(sys, "argv", ["synthetic_data.py", "--out", str(tmp_path), "--only", "vall"])
+    monkeypatch.setattr(sys, "argv",
+                        ["synthetic_data.py", "--out", str(tmp_path), "--only", "vall"])
     with pytest.raises(SystemExit) as exc:
         sd.main()
     assert exc.value.code == 2 and "unknown group(s) vall" in capsys.readouterr().err

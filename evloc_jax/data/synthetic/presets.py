@@ -12,7 +12,7 @@ events are where faces meet or occlude, which is what a network that sees only d
 LiDAR map points every 3.5 cm (``map_spacing``), about 1.5 px apart at 3 m, so the depth input and
 the supervised target flow cover ~4x the pixels of the 7 cm default (docs/results.md).
 Focal 256 px (``focal_ratio`` 1.6, ``experiments/synthetic_data.py --focal-ratio``) was tried in the
-seventh session: a pixel of flow error costs half the angle, but from scratch the network learned
+sixth session: a pixel of flow error costs half the angle, but from scratch the network learned
 far slower (docs/results.md), so the shipped camera stays at 128 px.
 """
 
