@@ -73,7 +73,6 @@ def main() -> int:
     from evloc_jax.data.samples import perturbation_path
     from evloc_jax.geometry import se3
     from evloc_jax.pose.evaluate import evaluate, model_predictor
-    from evloc_jax.pose.pnp import PnPOptions
     from evloc_jax.pose.weights import load_model
 
     cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
@@ -107,8 +106,7 @@ def main() -> int:
         c = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, test_perturbations=str(csv)),
                                 eval=dataclasses.replace(cfg.eval, iters=a.iters,
                                                          max_reproj_error=a.threshold))
-        s = evaluate(c, predict, progress=False, overlays=0,
-                     pnp_options=PnPOptions(max_reproj_error=a.threshold)).summary
+        s = evaluate(c, predict, progress=False, overlays=0).summary  # PnP at eval.max_reproj_error
         f = np.asarray(fits)
         cols = "  ".join(f"{m:>+6.2f}+-{sd:<4.2f}" for m, sd in zip(f.mean(0)[:3], f.std(0)[:3]))
         i_, r_ = s["initial"], s["refined"]

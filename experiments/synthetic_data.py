@@ -78,10 +78,11 @@ def main() -> int:
     p.add_argument("--map-spacing", type=float, default=SENSOR["map_spacing"],
                    help=f"LiDAR map point spacing, m (default {SENSOR['map_spacing']})")
     a = p.parse_args()
-    unknown = [g for g in a.only.split(",") if g.strip() not in GROUPS]
+    groups = [g.strip() for g in a.only.split(",")]
+    unknown = [g for g in groups if g not in GROUPS]
     if unknown:
         p.error(f"--only: unknown group(s) {', '.join(unknown)}; choose from {', '.join(GROUPS)}")
-    names = [n for g in a.only.split(",") for n in GROUPS[g.strip()]]
+    names = [n for g in groups for n in GROUPS[g]]
     simulate(a.out, names, {"focal_ratio": a.focal_ratio, "map_spacing": a.map_spacing})
     return 0
 
