@@ -1,22 +1,13 @@
 """experiments/perturbation_scaling.affine_residual on fields with a known answer."""
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import import_experiment  # tests/ is on sys.path (rootdir)
 
 
 @pytest.fixture(scope="module")
 def affine_residual():
-    sys.path.insert(0, str(ROOT / "experiments"))
-    try:
-        from perturbation_scaling import affine_residual
-    finally:
-        sys.path.remove(str(ROOT / "experiments"))
-    return affine_residual
+    return import_experiment("perturbation_scaling").affine_residual
 
 
 def _grid(h, w):

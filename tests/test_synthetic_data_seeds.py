@@ -3,17 +3,12 @@ the scene it is validated, tested or demonstrated on. A seed fixes the whole sce
 objects, textures, flight), so the seeds of training sequences must be disjoint from the others'."""
 
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import import_experiment  # tests/ is on sys.path (rootdir)
 
 
 def test_training_seeds_are_disjoint_from_validation_test_and_demo():
-    sys.path.insert(0, str(ROOT / "experiments"))
-    try:
-        import synthetic_data as sd
-    finally:
-        sys.path.remove(str(ROOT / "experiments"))
+    sd = import_experiment("synthetic_data")
     from evloc_jax.cli import build_parser
 
     demo_seed = build_parser().parse_args(["demo"]).seed
@@ -30,11 +25,7 @@ def test_training_seeds_are_disjoint_from_validation_test_and_demo():
 def test_sensor_flags_reach_the_simulator_and_bad_groups_fail(tmp_path, monkeypatch, capsys):
     import pytest
 
-    sys.path.insert(0, str(ROOT / "experiments"))
-    try:
-        import synthetic_data as sd
-    finally:
-        sys.path.remove(str(ROOT / "experiments"))
+    sd = import_experiment("synthetic_data")
     from evloc_jax.data.synthetic import simulate as sim_module
 
     seen = []
