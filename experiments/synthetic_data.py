@@ -77,13 +77,17 @@ def main() -> int:
                         "checkpoint's camera; 1.6: the sixth session's focal-256 trial)")
     p.add_argument("--map-spacing", type=float, default=SENSOR["map_spacing"],
                    help=f"LiDAR map point spacing, m (default {SENSOR['map_spacing']})")
+    p.add_argument("--texture-contrast", type=float, default=SENSOR["texture_contrast"],
+                   help=f"contrast of the face textures in [0, 1] (default {SENSOR['texture_contrast']}: "
+                        "plain faces; 0.3: data version 2 of the second to sixth sessions)")
     a = p.parse_args()
     groups = [g.strip() for g in a.only.split(",")]
     unknown = [g for g in groups if g not in GROUPS]
     if unknown:
         p.error(f"--only: unknown group(s) {', '.join(unknown)}; choose from {', '.join(GROUPS)}")
     names = [n for g in groups for n in GROUPS[g]]
-    simulate(a.out, names, {"focal_ratio": a.focal_ratio, "map_spacing": a.map_spacing})
+    simulate(a.out, names, {"focal_ratio": a.focal_ratio, "map_spacing": a.map_spacing,
+                            "texture_contrast": a.texture_contrast})
     return 0
 
 
