@@ -126,7 +126,7 @@ def main() -> int:
             raise SystemExit(f"unknown row {n!r}; choose from {list(ROWS)}")
     from synthetic_data import GROUPS, simulate
 
-    simulate(a.data, GROUPS["train"][:2] + GROUPS["test"] + GROUPS["biased"])
+    simulate(a.data, GROUPS["train"][:10] + GROUPS["test"] + GROUPS["biased"])
     runs = Path(a.runs)
     results = []
     for n in names:

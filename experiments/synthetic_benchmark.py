@@ -126,7 +126,7 @@ def main() -> int:
 
     from synthetic_data import GROUPS, simulate
 
-    simulate(a.data, GROUPS["train"] + GROUPS["val"] + GROUPS["test"])
+    simulate(a.data, GROUPS["train"] + GROUPS["more"] + GROUPS["val"] + GROUPS["test"])
     from evloc_jax.config import load_config
     from evloc_jax.pose import report
     from evloc_jax.pose.weights import load_model
