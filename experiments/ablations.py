@@ -34,8 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
-CLEAN = str([f"synth_train_{k}" for k in range(10)])
-BIASED = "['synth_biased_0', 'synth_biased_1']"
+CLEAN = [f"synth_train_{k}" for k in range(10)]
+BIASED = ["synth_biased_0", "synth_biased_1"]
 CLEAN_BUDGET = [f"data.train_sequences={CLEAN}", "train.epochs=1"]
 # fine-tuning of the main run (--bias-init) on the biased labels, lr 1e-4 one-cycle
 BIASED_BUDGET = [f"data.train_sequences={BIASED}", "data.representation='ts'", "train.epochs=2",
@@ -126,7 +126,7 @@ def main() -> int:
             raise SystemExit(f"unknown row {n!r}; choose from {list(ROWS)}")
     from synthetic_data import GROUPS, simulate
 
-    simulate(a.data, GROUPS["train"][:10] + GROUPS["test"] + GROUPS["biased"])
+    simulate(a.data, CLEAN + GROUPS["test"] + BIASED)  # the sequences the rows train and test on
     runs = Path(a.runs)
     results = []
     for n in names:

@@ -124,14 +124,15 @@ def main() -> int:
                    help="config override for the evaluation, e.g. eval.iters=24")
     a = p.parse_args()
 
-    from synthetic_data import GROUPS, simulate
+    from synthetic_data import simulate
 
-    simulate(a.data, GROUPS["train"] + GROUPS["more"] + GROUPS["val"] + GROUPS["test"])
     from evloc_jax.config import load_config
     from evloc_jax.pose import report
     from evloc_jax.pose.weights import load_model
 
     cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
+    # what the config trains and validates on, and the held-out scenes
+    simulate(a.data, [*cfg.data.train_sequences, cfg.data.test_sequence, *TEST_SEQUENCES])
     ckpt = a.ckpt
     if ckpt is None:
         if not (Path(a.workdir) / "checkpoints" / "latest").is_dir():

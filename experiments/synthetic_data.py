@@ -53,6 +53,10 @@ def simulate(out: str, names, sensor: dict | None = None) -> None:
     from evloc_jax.data.synthetic.config import SimulationConfig
     from evloc_jax.data.synthetic.simulate import simulate_sequence
 
+    unknown = [n for n in names if n not in SEQUENCES]
+    if unknown:
+        raise SystemExit(f"no simulator settings for {', '.join(unknown)}: "
+                         "experiments/synthetic_data.py SEQUENCES names the sequences it can simulate")
     for name in names:
         seed, duration, right, extra = SEQUENCES[name]
         files = [Path(out) / f"{name}{s}" for s in ("_data.h5", "_pose_gt.h5", "_global.pcd")]

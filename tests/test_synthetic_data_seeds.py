@@ -49,3 +49,12 @@ def test_sensor_flags_reach_the_simulator_and_bad_groups_fail(tmp_path, monkeypa
     with pytest.raises(SystemExit) as exc:
         sd.main()
     assert exc.value.code == 2 and "unknown group(s) vall" in capsys.readouterr().err
+
+
+def test_simulate_names_a_sequence_it_has_no_settings_for(tmp_path):
+    import pytest
+
+    sd = import_experiment("synthetic_data")
+    with pytest.raises(SystemExit, match="no simulator settings for synth_train_9999"):
+        sd.simulate(str(tmp_path), ["synth_val_0", "synth_train_9999"])
+    assert not any(tmp_path.iterdir())  # checked before anything is written

@@ -8,9 +8,11 @@ sample per pixel, renders at least 1 ms apart with a 3-step refinement threshold
 between are interpolated linearly; ~10x cheaper than the defaults on textured scenes), no
 grayscale frames.
 Scenes: plain faces (``texture_contrast`` 0: shading only), so the events come from where faces
-meet or occlude, which is what a network that sees only depth can match (the sixth sessions'
-30 % textures add events the depth cannot explain: docs/results.md, seventh session); LiDAR map points every 3.5 cm (``map_spacing``), about 1.5 px apart at 3 m, so the depth input and
-the supervised target flow cover ~4x the pixels of the 7 cm default (docs/results.md).
+meet or occlude, which is what a network that sees only depth can match (the 30 % textures of
+the second to sixth sessions add events no depth edge explains: docs/results.md, seventh
+session); LiDAR map points every 3.5 cm (``map_spacing``), about 1.5 px apart at 3 m, so the
+depth input and the supervised target flow cover ~4x the pixels of the 7 cm default
+(docs/results.md).
 Focal 256 px (``focal_ratio`` 1.6, ``experiments/synthetic_data.py --focal-ratio``) was tried in the
 sixth session: a pixel of flow error costs half the angle, but from scratch the network learned
 far slower (docs/results.md), so the shipped camera stays at 128 px.
