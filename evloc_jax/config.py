@@ -44,6 +44,9 @@ class DataConfig:
     max_rot_deg: float = 5.0
     max_trans: float = 0.5  # metres
     max_z: float = 0.1  # metres, limit of |tz|
+    # training only, an extension (SPEC 5 is uniform in the box): this share of the training
+    # perturbations is scaled by one U(0, 1) factor, so offsets near zero are seen (0 = SPEC)
+    small_offset_p: float = 0.0
     margin: int = 70  # pose indices skipped at each end of a sequence
     window_us: int = 100_000
     crop: tuple[int, int] = (600, 960)  # (H, W) pixels
@@ -224,6 +227,9 @@ def _validate(cfg: Config, source: str) -> None:
     for key, value in positive.items():
         if value <= 0:
             raise ValueError(f"{source}: {key} = {value} must be > 0")
+    if not 0.0 <= cfg.data.small_offset_p <= 1.0:
+        raise ValueError(f"{source}: data.small_offset_p = {cfg.data.small_offset_p} must lie in "
+                         "[0, 1] (the share of training perturbations scaled towards zero)")
     if not 0.0 < cfg.train.warmup < 1.0:
         raise ValueError(f"{source}: train.warmup = {cfg.train.warmup} must lie in (0, 1)")
 

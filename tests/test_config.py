@@ -66,6 +66,7 @@ def test_types_lists_and_ints_for_floats(tmp_path):
     ('[train]\noam_gradient = "maybe"\n', "train.oam_gradient"),
     ('[data]\ntrain_cameras = ["middle"]\n', "train_cameras"),
     ("seed = true\n", "seed must be an integer"),
+    ("[data]\nsmall_offset_p = 1.5\n", "data.small_offset_p = 1.5 must lie in [0, 1]"),
 ])
 def test_bad_files_name_the_key_and_the_file(tmp_path, text, needle):
     path = write(tmp_path, text)

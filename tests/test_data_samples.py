@@ -9,7 +9,7 @@ import pytest
 
 from evloc_jax.data import augment
 from evloc_jax.data.samples import EmptyViewError, SampleSource, assemble
-from evloc_jax.data.splits import pose_range, load_test_perturbations, train_ids
+from evloc_jax.data.splits import load_test_perturbations, pose_range, train_perturbation, train_ids
 
 H, W = 40, 64
 
@@ -156,6 +156,25 @@ def test_splits_and_margins():
     assert len(ids) == 2 * 10 + 2 * 5 and ids[0] == ("a", "left", 70) and ids[-1] == ("b", "right", 74)
     with pytest.raises(ValueError, match="too few for a margin"):
         pose_range(140, 70, "short")
+
+
+def test_training_perturbations_and_small_offsets():
+    box = np.array([0.5, 0.5, 0.1, *np.deg2rad([5.0] * 3)])
+    # p = 0 (SPEC 5) is the plain uniform box, drawing exactly what rng.uniform(-1, 1, 6) draws
+    plain = np.stack([train_perturbation(np.random.default_rng(s), 5.0, 0.5, 0.1) for s in range(4)])
+    expect = np.stack([np.random.default_rng(s).uniform(-1, 1, 6) * box for s in range(4)])
+    np.testing.assert_array_equal(plain, expect)
+    rng = np.random.default_rng(0)
+    n = 4000
+    for p in (0.0, 0.5, 1.0):
+        u = np.stack([train_perturbation(rng, 5.0, 0.5, 0.1, p) for _ in range(n)]) / box
+        assert np.all(np.abs(u) <= 1.0)
+        # the largest of 6 normalised components: P(max < a) = a^6 in the box; scaled by c ~ U(0,1)
+        # it is P(c * max < a) = integral_0^1 min(1, (a / c)^6) dc = a * 6/5 for a <= 1
+        a = 0.3
+        expected = (1 - p) * a**6 + p * a * 6 / 5
+        got = np.mean(np.abs(u).max(axis=1) < a)
+        assert abs(got - expected) < 4 * np.sqrt(expected * (1 - expected) / n) + 1e-3, (p, got, expected)
 
 
 def test_authors_csv_and_generated_file(shared_file, tmp_path):

@@ -265,7 +265,8 @@ class SampleSource:
         frame, points, intr, n_events, empty = self.inputs(sid)
         h, w = frame.shape[:2]
         if self.split == "train":
-            params = train_perturbation(rng, cfg.max_rot_deg, cfg.max_trans, cfg.max_z)
+            params = train_perturbation(rng, cfg.max_rot_deg, cfg.max_trans, cfg.max_z,
+                                        cfg.small_offset_p)
             offset = augment.crop_offset(h, w, cfg.crop, rng)
             do_mirror, angle = (augment.draw(rng, cfg.mirror_p, cfg.rotate_deg) if cfg.augment
                                 else (False, 0.0))

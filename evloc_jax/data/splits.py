@@ -75,8 +75,17 @@ def load_test_perturbations(path: str | os.PathLike, n: int, *, seed: int, max_r
 
 
 def train_perturbation(rng: np.random.Generator, max_rot_deg: float, max_trans: float,
-                       max_z: float) -> np.ndarray:
-    """(6,) [tx, ty, tz, rx, ry, rz] of one training sample from its own rng (SPEC 5 ranges)."""
+                       max_z: float, small_offset_p: float = 0.0) -> np.ndarray:
+    """(6,) [tx, ty, tz, rx, ry, rz] of one training sample from its own rng (SPEC 5 ranges).
+
+    Each component is uniform in its range; with probability ``small_offset_p`` (an extension,
+    0 = SPEC) the whole vector is then scaled by one factor ~ U(0, 1), so the network also sees
+    initial poses close to the true one (uniform boxes make a < 1 deg offset on all three angles
+    rare: ~0.2 % at +-5 deg).
+    """
     r = np.deg2rad(max_rot_deg)
     scale = np.array([max_trans, max_trans, min(max_trans, max_z), r, r, r])
-    return rng.uniform(-1.0, 1.0, 6) * scale
+    params = rng.uniform(-1.0, 1.0, 6) * scale
+    if small_offset_p > 0.0 and rng.uniform() < small_offset_p:
+        params = params * rng.uniform()
+    return params
