@@ -3,6 +3,7 @@ corrupted copies of the target flow (docs/results.md).
 
     python experiments/pnp_sensitivity.py --ckpt runs/synthetic_small --data data/synthetic \
         [--set "data.cache_dir='DIR'"] [--threshold 8] [--noise 4 8] [--scale 0.8] [--cell 8 32]
+        [--parallax 0.8 0.6]
 
 Rows, each evaluated like ``evloc evaluate`` on ``data.test_sequence`` (for ``synthetic_small``:
 synth_val_0, never the held-out test scenes) with the PnP threshold ``--threshold``:
@@ -14,11 +15,16 @@ synth_val_0, never the held-out test scenes) with the PnP threshold ``--threshol
   target + N(0, s) the target plus Gaussian noise of s px per component (``--noise``), seed 0,
                    independent per pixel;
   ... smooth, cell c   the same noise drawn on a grid of c x c px cells and bilinearly upsampled
-                   (``--cell``): errors correlated over ~c px, like a network's coarse flow.
+                   (``--cell``): errors correlated over ~c px, like a network's coarse flow;
+  target, parallax x s   the part of the target that varies with inverse depth (``parallax_fit``)
+                   scaled by s about its mean (``--parallax``), the rest kept: a flow whose near
+                   points move too little against the far ones, which PnP reads as rotation.
 Comparing the model's row with corrupted targets of the same EPE tells which kind of error the
 model makes, and what EPE a network must reach before PnP localises.
 Also printed: the model's mean EPE on supervised pixels, its least-squares scale k against the
-target (pred ~ k target) and the EPE left after that scale.
+target (pred ~ k target) and the EPE left after that scale; and, over samples, how the model's
+per-sample ``parallax_fit`` coefficients follow the target's (slope and correlation of the
+inverse-depth term, what translation moves, and of the constant term, what rotation moves).
 """
 
 from __future__ import annotations
@@ -45,6 +51,36 @@ def on_supervised_pixels(predict):
     return wrapped
 
 
+def parallax_fit(flow, inv_depth, mask):
+    """Least-squares fit of one flow field as ``a + b / d + c (x - W/2) + e (y - H/2)``.
+
+    flow: (H, W, 2) px; inv_depth: (H, W) 1/m; mask: (H, W) bool, the pixels to fit (>= 4, with
+    some spread in inverse depth). Returns (4, 2) float64: rows a (px), b (px m), c, e; columns
+    the x and y flow. For a small camera motion b ~ f t and a ~ f omega (translation and rotation
+    across the optical axis): how PnP tells them apart is b against a.
+    """
+    import numpy as np
+
+    ys, xs = np.nonzero(mask)
+    if len(xs) < 4:
+        raise ValueError(f"parallax_fit needs >= 4 masked pixels, got {len(xs)}")
+    h, w = mask.shape
+    design = np.stack([np.ones(len(xs)), inv_depth[ys, xs], xs - w / 2, ys - h / 2], 1)
+    return np.linalg.lstsq(design, np.asarray(flow, np.float64)[ys, xs], rcond=None)[0]
+
+
+def scale_parallax(flow, inv_depth, mask, s):
+    """``flow`` with its fitted inverse-depth term (``parallax_fit``) scaled by ``s`` about its
+    mean over ``mask``; the constant, affine and unexplained parts are kept. (H, W, 2)."""
+    import numpy as np
+
+    b = parallax_fit(flow, inv_depth, mask)[1]
+    out = np.array(flow, np.float64)
+    mean = inv_depth[mask].mean()
+    out[mask] += (s - 1.0) * (inv_depth[mask] - mean)[:, None] * b
+    return out.astype(np.asarray(flow).dtype)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="run folder or .pth")
@@ -54,6 +90,8 @@ def main() -> int:
     p.add_argument("--noise", type=float, nargs="*", default=[4.0, 8.0], help="sigmas, px")
     p.add_argument("--scale", type=float, nargs="*", default=[0.8])
     p.add_argument("--cell", type=int, nargs="*", default=[8, 32], help="smooth-noise cells, px")
+    p.add_argument("--parallax", type=float, nargs="*", default=[0.8, 0.6],
+                   help="scales of the target's inverse-depth term")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     a = p.parse_args()
     if a.threshold <= 0 or any(c < 1 for c in a.cell):
@@ -72,13 +110,20 @@ def main() -> int:
     net = memoised(model_predictor(model, variables, cfg.eval.iters))  # shared by the model rows
     sums = np.zeros(3)  # EPE, k, EPE after the scale k (sums over samples)
     count = [0]
+    fits = []  # (target, model) parallax_fit coefficients per sample
+    max_depth = float(cfg.data.max_depth)
+
+    def inverse_depth(batch):
+        d = np.asarray(batch["depth"], np.float64)[..., 0] * max_depth
+        return np.where(d > 0, 1.0 / np.maximum(d, 1e-6), 0.0)
 
     def model_flow(batch):
         flow = net(batch)
         mask = batch["mask"].astype(bool).reshape(flow.shape[:3])
-        for f, t, m in zip(flow, batch["flow"], mask):
+        for f, t, m, inv in zip(flow, batch["flow"], mask, inverse_depth(batch)):
             if m.sum() < 10:
                 continue
+            fits.append((parallax_fit(t, inv, m), parallax_fit(f, inv, m)))
             pred, target = f[m], t[m]
             k = float((pred * target).sum() / (target * target).sum())
             sums[:] += (np.linalg.norm(pred - target, axis=1).mean(), k,
@@ -111,6 +156,14 @@ def main() -> int:
              for s in a.noise]
     rows += [(f"target + N(0, {s:g}) smooth, cell {c}", on_supervised_pixels(noisy(s, c)))
              for c in a.cell for s in a.noise]
+    def parallax_scaled(scale):
+        def predict(b):
+            mask = b["mask"].astype(bool).reshape(b["flow"].shape[:3])
+            return np.stack([scale_parallax(t, inv, m, scale) if m.sum() >= 10 else t
+                             for t, m, inv in zip(b["flow"], mask, inverse_depth(b))])
+        return on_supervised_pixels(predict)
+
+    rows += [(f"target, parallax x {s:g}, supervised pixels", parallax_scaled(s)) for s in a.parallax]
     print(f"validation: {cfg.data.test_sequence}, weights {a.ckpt}, PnP threshold {a.threshold:g} px, "
           f"{cfg.eval.iters} iterations")
     print(f"{'flow':44s} {'t ratio':>7} {'r ratio':>7} {'outl.':>5} {'EPE':>6}")
@@ -124,6 +177,15 @@ def main() -> int:
     epe, k, after = sums / max(count[0], 1)
     print(f"model on supervised pixels: EPE {epe:.2f} px, scale k {k:.3f}, "
           f"EPE after the scale {after:.2f} px")
+    if fits:
+        f = np.asarray(fits)  # (N, 2 target|model, 4 terms, 2 axes)
+        for term, label in ((1, "inverse-depth term b (translation)"), (0, "constant term a (rotation)")):
+            for axis, name in ((0, "x"), (1, "y")):
+                t, m = f[:, 0, term, axis], f[:, 1, term, axis]
+                slope = float(np.polyfit(t, m, 1)[0]) if t.std() > 0 else float("nan")
+                corr = float(np.corrcoef(t, m)[0, 1]) if t.std() > 0 and m.std() > 0 else float("nan")
+                print(f"model's {label}, {name}: slope {slope:.3f} against the target's, "
+                      f"correlation {corr:.3f}")
     return 0
 
 
