@@ -205,7 +205,8 @@ def _cfg(root, **kw):
     base = dict(dataset="m3ed", root=str(root), train_sequences=("tiny",),
                 train_cameras=("left", "right"), test_sequence="tiny", test_camera="left",
                 test_perturbations="", perturbation_seed=0, max_rot_deg=5.0, max_trans=0.5,
-                max_z=0.1, margin=2, window_us=100_000, crop=(32, 48), local_map_x=(-1.0, 10.0),
+                max_z=0.1, small_offset_p=0.0, margin=2, window_us=100_000, crop=(32, 48),
+                local_map_x=(-1.0, 10.0),
                 local_map_y=(-5.0, 5.0), max_depth=10.0, occlusion_kernel=5,
                 occlusion_threshold=3.0, representation="count", augment=True, mirror_p=0.5,
                 rotate_deg=5.0, cache_dir="", batch_size=2, num_workers=0, shuffle_seed=0)
@@ -233,6 +234,15 @@ def test_source_on_a_tiny_m3ed_file(tmp_path):
     assert all(np.array_equal(a[k], b[k]) for k in a)
     c = train.sample(3, epoch=2)
     assert not np.array_equal(a["perturbation"], c["perturbation"])
+    # data.small_offset_p reaches the training perturbations: with p = 1 every one is shrunk
+    from evloc_jax.geometry.se3 import transform_to_params
+
+    box = np.array([0.5, 0.5, 0.1, *np.deg2rad([5.0] * 3)])
+    small = SampleSource(_cfg(tmp_path, small_offset_p=1.0, augment=False), "train")
+    full = SampleSource(_cfg(tmp_path, augment=False), "train")
+    norm = [[np.abs(np.asarray(transform_to_params(src.sample(k, epoch=e)["perturbation"])) / box).max()
+             for k in range(12) for e in range(3)] for src in (small, full)]
+    assert np.mean(norm[0]) < 0.75 * np.mean(norm[1]), norm
 
 
 def test_source_through_the_loader_and_empty_windows(tmp_path):
