@@ -38,6 +38,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+MIN_PIXELS = 10  # supervised pixels a sample needs before its flow is fitted or rescaled
+
+
+def supervised(batch):
+    """(B, H, W) bool: the pixels of ``batch`` that have a target flow."""
+    return batch["mask"].astype(bool).reshape(batch["depth"].shape[:3])
+
+
 def on_supervised_pixels(predict):
     """``predict`` whose batch has its depth input cleared where there is no target, after the
     flow is predicted (``evaluate`` solves PnP on ``batch["depth"]`` after calling ``predict``)."""
@@ -45,7 +53,7 @@ def on_supervised_pixels(predict):
 
     def wrapped(batch):
         flow = predict(batch)
-        mask = batch["mask"].astype(bool).reshape(batch["depth"].shape[:3])
+        mask = supervised(batch)
         batch["depth"] = np.where(mask[..., None], batch["depth"], 0).astype(batch["depth"].dtype)
         return flow
     return wrapped
@@ -119,9 +127,8 @@ def main() -> int:
 
     def model_flow(batch):
         flow = net(batch)
-        mask = batch["mask"].astype(bool).reshape(flow.shape[:3])
-        for f, t, m, inv in zip(flow, batch["flow"], mask, inverse_depth(batch)):
-            if m.sum() < 10:
+        for f, t, m, inv in zip(flow, batch["flow"], supervised(batch), inverse_depth(batch)):
+            if m.sum() < MIN_PIXELS:
                 continue
             fits.append((parallax_fit(t, inv, m), parallax_fit(f, inv, m)))
             pred, target = f[m], t[m]
@@ -156,11 +163,11 @@ def main() -> int:
              for s in a.noise]
     rows += [(f"target + N(0, {s:g}) smooth, cell {c}", on_supervised_pixels(noisy(s, c)))
              for c in a.cell for s in a.noise]
+
     def parallax_scaled(scale):
         def predict(b):
-            mask = b["mask"].astype(bool).reshape(b["flow"].shape[:3])
-            return np.stack([scale_parallax(t, inv, m, scale) if m.sum() >= 10 else t
-                             for t, m, inv in zip(b["flow"], mask, inverse_depth(b))])
+            return np.stack([scale_parallax(t, inv, m, scale) if m.sum() >= MIN_PIXELS else t
+                             for t, m, inv in zip(b["flow"], supervised(b), inverse_depth(b))])
         return on_supervised_pixels(predict)
 
     rows += [(f"target, parallax x {s:g}, supervised pixels", parallax_scaled(s)) for s in a.parallax]

@@ -12,6 +12,8 @@ from evloc_jax.data.samples import EmptyViewError, SampleSource, assemble
 from evloc_jax.data.splits import load_test_perturbations, pose_range, train_perturbation, train_ids
 
 H, W = 40, 64
+# the SPEC 5 perturbation box of _cfg: tx, ty (m), tz (m, |tz| <= 0.1), rx, ry, rz (rad)
+BOX = np.array([0.5, 0.5, 0.1, *np.deg2rad([5.0] * 3)])
 
 
 def _points(n=1500, seed=0):
@@ -159,15 +161,14 @@ def test_splits_and_margins():
 
 
 def test_training_perturbations_and_small_offsets():
-    box = np.array([0.5, 0.5, 0.1, *np.deg2rad([5.0] * 3)])
     # p = 0 (SPEC 5) is the plain uniform box, drawing exactly what rng.uniform(-1, 1, 6) draws
     plain = np.stack([train_perturbation(np.random.default_rng(s), 5.0, 0.5, 0.1) for s in range(4)])
-    expect = np.stack([np.random.default_rng(s).uniform(-1, 1, 6) * box for s in range(4)])
+    expect = np.stack([np.random.default_rng(s).uniform(-1, 1, 6) * BOX for s in range(4)])
     np.testing.assert_array_equal(plain, expect)
     rng = np.random.default_rng(0)
     n = 4000
     for p in (0.0, 0.5, 1.0):
-        u = np.stack([train_perturbation(rng, 5.0, 0.5, 0.1, p) for _ in range(n)]) / box
+        u = np.stack([train_perturbation(rng, 5.0, 0.5, 0.1, p) for _ in range(n)]) / BOX
         assert np.all(np.abs(u) <= 1.0)
         # the largest of 6 normalised components: P(max < a) = a^6 in the box; scaled by c ~ U(0,1)
         # it is P(c * max < a) = integral_0^1 min(1, (a / c)^6) dc = a * 6/5 for a <= 1
@@ -237,10 +238,9 @@ def test_source_on_a_tiny_m3ed_file(tmp_path):
     # data.small_offset_p reaches the training perturbations: with p = 1 every one is shrunk
     from evloc_jax.geometry.se3 import transform_to_params
 
-    box = np.array([0.5, 0.5, 0.1, *np.deg2rad([5.0] * 3)])
     small = SampleSource(_cfg(tmp_path, small_offset_p=1.0, augment=False), "train")
     full = SampleSource(_cfg(tmp_path, augment=False), "train")
-    norm = [[np.abs(np.asarray(transform_to_params(src.sample(k, epoch=e)["perturbation"])) / box).max()
+    norm = [[np.abs(np.asarray(transform_to_params(src.sample(k, epoch=e)["perturbation"])) / BOX).max()
              for k in range(12) for e in range(3)] for src in (small, full)]
     assert np.mean(norm[0]) < 0.75 * np.mean(norm[1]), norm
 
