@@ -98,6 +98,9 @@ class TrainConfig:
     iters: int = 12
     gamma: float = 0.8
     oam_gradient: str = "stop"  # "stop" (release) | "through"
+    # > 0 (an extension, not in the paper): add this times the size of the pose error the flow
+    # error implies (training/pose_loss.py; 1 unit = 0.1 m or 1 degree) to the flow loss
+    pose_loss_weight: float = 0.0
     workdir: str = "runs/default"
     keep: int = 3  # latest checkpoints kept
     val_every: int = 1  # epochs between validations
@@ -230,6 +233,12 @@ def _validate(cfg: Config, source: str) -> None:
     if not 0.0 <= cfg.data.small_offset_p <= 1.0:
         raise ValueError(f"{source}: data.small_offset_p = {cfg.data.small_offset_p} must lie in "
                          "[0, 1] (the share of training perturbations scaled towards zero)")
+    if cfg.train.pose_loss_weight < 0.0:
+        raise ValueError(f"{source}: train.pose_loss_weight = {cfg.train.pose_loss_weight} must be "
+                         ">= 0 (0 turns the pose loss off)")
+    if cfg.train.pose_loss_weight > 0.0 and cfg.model.oam:
+        raise ValueError(f"{source}: train.pose_loss_weight > 0 is not supported with model.oam = "
+                         "true (the OAM's targets change per iteration); set one of them off")
     if not 0.0 < cfg.train.warmup < 1.0:
         raise ValueError(f"{source}: train.warmup = {cfg.train.warmup} must lie in (0, 1)")
 

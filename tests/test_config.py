@@ -67,6 +67,8 @@ def test_types_lists_and_ints_for_floats(tmp_path):
     ('[data]\ntrain_cameras = ["middle"]\n', "train_cameras"),
     ("seed = true\n", "seed must be an integer"),
     ("[data]\nsmall_offset_p = 1.5\n", "data.small_offset_p = 1.5 must lie in [0, 1]"),
+    ("[train]\npose_loss_weight = -1.0\n", "train.pose_loss_weight = -1.0 must be >= 0"),
+    ("[model]\noam = true\n[train]\npose_loss_weight = 1.0\n", "not supported with model.oam"),
 ])
 def test_bad_files_name_the_key_and_the_file(tmp_path, text, needle):
     path = write(tmp_path, text)

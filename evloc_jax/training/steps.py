@@ -4,7 +4,8 @@
     eval_step = make_eval_step(model, cfg)        # (state, batch) -> metrics
 
 batch: depth (B,H,W,1) in [0,1], events (B,H,W,C) in [0,1], flow (B,H,W,2) px, mask (B,H,W)
-bool; with the OAM also points (B,N,3), valid (B,N), perturbation (B,4,4), intrinsics (B,4).
+bool; with the OAM also points (B,N,3), valid (B,N), perturbation (B,4,4), intrinsics (B,4);
+with ``train.pose_loss_weight`` > 0 also intrinsics (pose_loss.py).
 The dropout key of step s is ``fold_in(state.rng, s)``, so a resumed run draws the same keys.
 A step whose loss or gradient is not finite leaves the state unchanged (metrics show it); the
 loop then stops.
@@ -20,6 +21,7 @@ import numpy as np
 import optax
 
 from evloc_jax.training.loss import flow_metrics, sequence_loss
+from evloc_jax.training.pose_loss import pose_loss
 from evloc_jax.training.targets import OAM_KEYS, step_targets
 
 BATCH_KEYS = ("depth", "events", "flow", "mask") + OAM_KEYS
@@ -39,6 +41,7 @@ def select_batch(batch: dict) -> dict:
 def train_step_fn(model, cfg):
     """The pure (unjitted) train step; jit it yourself or use ``make_train_step``."""
     iters, gamma = cfg.train.iters, cfg.train.gamma
+    pose_weight = float(cfg.train.pose_loss_weight)
 
     def loss_fn(params, state, batch, key):
         variables = {"params": params, "batch_stats": state.batch_stats}
@@ -46,6 +49,15 @@ def train_step_fn(model, cfg):
                                     train=True, rngs={"dropout": key}, mutable=["batch_stats"])
         target, mask = step_targets(out, batch, cfg)
         loss, metrics = sequence_loss(out.flow_up, target, mask, gamma)
+        if pose_weight > 0.0:
+            if "intrinsics" not in batch:
+                raise ValueError("train.pose_loss_weight > 0 needs the batch's intrinsics")
+            extra, metrics["pose_t_m"], metrics["pose_r_deg"] = pose_loss(
+                out.flow_up, target, mask, batch["depth"], batch["intrinsics"],
+                max_depth=cfg.data.max_depth, gamma=gamma)
+            metrics["flow_loss"] = loss
+            loss = loss + pose_weight * extra
+            metrics["loss"] = loss
         return loss, (metrics, new_vars.get("batch_stats", state.batch_stats))
 
     def step(state, batch):
