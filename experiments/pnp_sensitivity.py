@@ -19,6 +19,9 @@ synth_val_0, never the held-out test scenes) with the PnP threshold ``--threshol
   target, parallax x s   the part of the target that varies with inverse depth (``parallax_fit``)
                    scaled by s about its mean (``--parallax``), the rest kept: a flow whose near
                    points move too little against the far ones, which PnP reads as rotation.
+With ``--only-model`` just the model's row. Also printed: the model's implied pose error
+(``training.pose_loss.implied_pose_error``, the first-order least-squares pose error of its flow
+error), median size and per-axis signed median and spread, to set beside its PnP row.
 Comparing the model's row with corrupted targets of the same EPE tells which kind of error the
 model makes, and what EPE a network must reach before PnP localises.
 Also printed: the model's mean EPE on supervised pixels, its least-squares scale k against the
@@ -100,17 +103,20 @@ def main() -> int:
     p.add_argument("--cell", type=int, nargs="*", default=[8, 32], help="smooth-noise cells, px")
     p.add_argument("--parallax", type=float, nargs="*", default=[0.8, 0.6],
                    help="scales of the target's inverse-depth term")
+    p.add_argument("--only-model", action="store_true", help="only the model's row")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     a = p.parse_args()
     if a.threshold <= 0 or any(c < 1 for c in a.cell):
         p.error("--threshold must be > 0 pixels and --cell >= 1")
 
+    import jax.numpy as jnp
     import numpy as np
 
     from evloc_jax.config import load_config
     from evloc_jax.pose.evaluate import evaluate, memoised, model_predictor
     from evloc_jax.pose.pnp import PnPOptions
     from evloc_jax.pose.weights import load_model
+    from evloc_jax.training.pose_loss import R_UNIT, T_UNIT, implied_pose_error
 
     cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
     cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, max_reproj_error=a.threshold))
@@ -119,6 +125,7 @@ def main() -> int:
     sums = np.zeros(3)  # EPE, k, EPE after the scale k (sums over samples)
     count = [0]
     fits = []  # (target, model) parallax_fit coefficients per sample
+    implied = []  # the model's implied pose error per sample (tx, ty, tz per 0.1 m, w per degree)
     max_depth = float(cfg.data.max_depth)
 
     def inverse_depth(batch):
@@ -127,6 +134,10 @@ def main() -> int:
 
     def model_flow(batch):
         flow = net(batch)
+        mask = supervised(batch) & (np.asarray(batch["depth"])[..., 0] > 0)
+        xi = implied_pose_error(jnp.asarray(flow - batch["flow"]), jnp.asarray(
+            inverse_depth(batch), jnp.float32), jnp.asarray(mask), jnp.asarray(batch["intrinsics"]))
+        implied.extend(x for x, m in zip(np.asarray(xi), mask) if m.sum() >= MIN_PIXELS)
         for f, t, m, inv in zip(flow, batch["flow"], supervised(batch), inverse_depth(batch)):
             if m.sum() < MIN_PIXELS:
                 continue
@@ -171,6 +182,8 @@ def main() -> int:
         return on_supervised_pixels(predict)
 
     rows += [(f"target, parallax x {s:g}, supervised pixels", parallax_scaled(s)) for s in a.parallax]
+    if a.only_model:
+        rows = rows[:1]
     print(f"validation: {cfg.data.test_sequence}, weights {a.ckpt}, PnP threshold {a.threshold:g} px, "
           f"{cfg.eval.iters} iterations")
     print(f"{'flow':44s} {'t ratio':>7} {'r ratio':>7} {'outl.':>5} {'EPE':>6}")
@@ -184,6 +197,13 @@ def main() -> int:
     epe, k, after = sums / max(count[0], 1)
     print(f"model on supervised pixels: EPE {epe:.2f} px, scale k {k:.3f}, "
           f"EPE after the scale {after:.2f} px")
+    if implied:
+        x = np.asarray(implied)
+        x = np.concatenate([x[:, :3] * T_UNIT * 100, x[:, 3:] * np.rad2deg(R_UNIT)], 1)
+        print(f"model's implied pose error: median {np.median(np.linalg.norm(x[:, :3], axis=1)):.2f} cm"
+              f" / {np.median(np.linalg.norm(x[:, 3:], axis=1)):.2f} deg; per axis (tx ty tz cm, "
+              "wx wy wz deg) signed median " + " ".join(f"{v:.2f}" for v in np.median(x, 0))
+              + ", spread " + " ".join(f"{v:.2f}" for v in x.std(0)))
     if fits:
         f = np.asarray(fits)  # (N, 2 target|model, 4 terms, 2 axes)
         for term, label in ((1, "inverse-depth term b (translation)"), (0, "constant term a (rotation)")):
