@@ -101,6 +101,9 @@ class TrainConfig:
     # > 0 (an extension, not in the paper): add this times the size of the pose error the flow
     # error implies (training/pose_loss.py; 1 unit = 0.1 m or 1 degree) to the flow loss
     pose_loss_weight: float = 0.0
+    # > 0: the pose loss fits only the pixels whose flow error is below this many pixels (as
+    # RANSAC keeps its inliers); 0: every supervised pixel
+    pose_loss_inlier_px: float = 0.0
     workdir: str = "runs/default"
     keep: int = 3  # latest checkpoints kept
     val_every: int = 1  # epochs between validations
@@ -236,6 +239,9 @@ def _validate(cfg: Config, source: str) -> None:
     if cfg.train.pose_loss_weight < 0.0:
         raise ValueError(f"{source}: train.pose_loss_weight = {cfg.train.pose_loss_weight} must be "
                          ">= 0 (0 turns the pose loss off)")
+    if cfg.train.pose_loss_inlier_px < 0.0:
+        raise ValueError(f"{source}: train.pose_loss_inlier_px = {cfg.train.pose_loss_inlier_px} "
+                         "must be >= 0 pixels (0 fits every supervised pixel)")
     if cfg.train.pose_loss_weight > 0.0 and cfg.model.oam:
         raise ValueError(f"{source}: train.pose_loss_weight > 0 is not supported with model.oam = "
                          "true (the OAM's targets change per iteration); set one of them off")

@@ -69,6 +69,7 @@ def test_types_lists_and_ints_for_floats(tmp_path):
     ("[data]\nsmall_offset_p = 1.5\n", "data.small_offset_p = 1.5 must lie in [0, 1]"),
     ("[train]\npose_loss_weight = -1.0\n", "train.pose_loss_weight = -1.0 must be >= 0"),
     ("[model]\noam = true\n[train]\npose_loss_weight = 1.0\n", "not supported with model.oam"),
+    ("[train]\npose_loss_inlier_px = -2.0\n", "train.pose_loss_inlier_px = -2.0 must be >= 0"),
 ])
 def test_bad_files_name_the_key_and_the_file(tmp_path, text, needle):
     path = write(tmp_path, text)

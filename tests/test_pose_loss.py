@@ -68,6 +68,22 @@ def test_the_loss_is_the_size_of_the_motion_and_zero_for_the_right_flow():
     assert float(exact) < 1e-3
 
 
+def test_the_inlier_fit_ignores_gross_errors():
+    depth, mask = scene(3)
+    t, omega = np.array([0.003, -0.002, 0.0]), np.deg2rad([0.04, 0.0, 0.05])
+    error = rigid_flow(depth, t, omega)
+    gross = np.random.default_rng(3).uniform(size=(H, W)) < 0.2
+    error[gross] += (40.0, -25.0)  # a fifth of the pixels far off, as RANSAC would reject them
+    target = np.zeros((H, W, 2))
+    args = (f32(error[None, None]), f32(target[None]), jnp.asarray(mask[None]),
+            f32(depth[None, ..., None] / 10.0), f32(INTRINSICS[None]))
+    size = np.linalg.norm(t) / T_UNIT + np.linalg.norm(omega) / R_UNIT
+    robust = float(pose_loss(*args, max_depth=10.0, inlier_px=8.0)[0])
+    plain = float(pose_loss(*args, max_depth=10.0)[0])
+    assert robust == pytest.approx(size, rel=0.03)
+    assert plain > 10 * size
+
+
 def test_sparse_samples_do_not_count_and_nan_outside_the_mask_does_not_leak():
     depth, mask = scene(2)
     sparse = np.zeros_like(mask)

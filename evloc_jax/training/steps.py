@@ -54,7 +54,7 @@ def train_step_fn(model, cfg):
                 raise ValueError("train.pose_loss_weight > 0 needs the batch's intrinsics")
             extra, metrics["pose_t_m"], metrics["pose_r_deg"] = pose_loss(
                 out.flow_up, target, mask, batch["depth"], batch["intrinsics"],
-                max_depth=cfg.data.max_depth, gamma=gamma)
+                max_depth=cfg.data.max_depth, gamma=gamma, inlier_px=cfg.train.pose_loss_inlier_px)
             metrics["flow_loss"] = loss
             loss = loss + pose_weight * extra
             metrics["loss"] = loss
