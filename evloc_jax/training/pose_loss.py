@@ -27,7 +27,7 @@ import numpy as np
 
 T_UNIT = 0.1  # metres: one unit of the loss
 R_UNIT = float(np.deg2rad(1.0))  # radians: one unit of the loss
-MIN_PIXELS = 50  # supervised pixels a sample needs to be counted
+MIN_PIXELS = 50  # pixels in the fit a sample needs to be counted
 RIDGE = 1.0  # px^2 added to the diagonal of J^T J (parameters in the units above)
 
 
