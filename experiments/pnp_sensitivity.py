@@ -134,11 +134,12 @@ def main() -> int:
 
     def model_flow(batch):
         flow = net(batch)
-        mask = supervised(batch) & (np.asarray(batch["depth"])[..., 0] > 0)
-        xi = implied_pose_error(jnp.asarray(flow - batch["flow"]), jnp.asarray(
-            inverse_depth(batch), jnp.float32), jnp.asarray(mask), jnp.asarray(batch["intrinsics"]))
+        sup, inv_depth = supervised(batch), inverse_depth(batch)
+        mask = sup & (np.asarray(batch["depth"])[..., 0] > 0)
+        xi = implied_pose_error(jnp.asarray(flow - batch["flow"]), jnp.asarray(inv_depth, jnp.float32),
+                                jnp.asarray(mask), jnp.asarray(batch["intrinsics"]))
         implied.extend(x for x, m in zip(np.asarray(xi), mask) if m.sum() >= MIN_PIXELS)
-        for f, t, m, inv in zip(flow, batch["flow"], supervised(batch), inverse_depth(batch)):
+        for f, t, m, inv in zip(flow, batch["flow"], sup, inv_depth):
             if m.sum() < MIN_PIXELS:
                 continue
             fits.append((parallax_fit(t, inv, m), parallax_fit(f, inv, m)))
