@@ -1,15 +1,17 @@
 """Proof on synthetic data: train on simulated scenes, localise on held-out ones (docs/results.md).
 
     python experiments/synthetic_benchmark.py --data data/synthetic            # everything
-    python experiments/synthetic_benchmark.py --data DIR --ckpt evloc_jax/assets/demo_small.pth
+    python experiments/synthetic_benchmark.py --data DIR --ckpt evloc_jax/assets/demo_small.pth  # shipped
 
 1. simulates the sequences of ``experiments/synthetic_data.py`` that are missing (training scenes
    seeds 0..59, the validation scene seed 60, held-out test scenes seeds 100, 101);
 2. trains with the project's command, ``evloc train --config configs/synthetic_small.toml --set
-   data.root=DIR`` (3 epochs, ~50 min on 2 cores; skipped when ``--ckpt`` is given or the run
-   folder already has checkpoints), and exports the weights as a float16 release-layout ``.pth``
-   (``--export``, default ``evloc_jax/assets/demo_small.pth``, with the config copied beside it
-   as ``demo_small.toml``; through ``models.release``), which is what is evaluated;
+   data.root=DIR`` (1 epoch over 300 scenes, ~87 min on 2 cores; skipped when ``--ckpt`` is
+   given or the run folder already has checkpoints), and exports the weights as a float16
+   release-layout ``.pth`` (``--export``, default ``<workdir>/demo_small.pth``, with the config
+   copied beside it as ``demo_small.toml``; through ``models.release``), which is what is
+   evaluated. The shipped ``evloc_jax/assets/demo_small.pth`` is the export of the longer chain
+   of ``experiments/synthetic_chain.py``; evaluate it with ``--ckpt``;
 3. evaluates (SPEC 10, 11) on each held-out sequence, left camera, with the fixed perturbation CSV
    ``experiments/perturbations/<seq>_left.csv`` (+-5 deg, +-0.5 m, |z| <= 0.1 m, perturbation
    seeds 0 and 1, generated once), and prints the SPEC 11 table per sequence and over both, the
@@ -111,13 +113,14 @@ def proof_lines(summary: dict) -> tuple[list[str], bool]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="data/synthetic", help="folder of the simulated sequences")
-    p.add_argument("--config", default=str(CONFIG))
+    p.add_argument("--config", help="experiment TOML (default: the .toml beside a --ckpt .pth, "
+                   "else configs/synthetic_small.toml)")
     p.add_argument("--workdir", default="runs/synthetic_small", help="training run folder")
     p.add_argument("--train-set", dest="train_overrides", action="append", default=[],
                    help="config override for training only, e.g. \"data.cache_dir='DIR'\"")
     p.add_argument("--ckpt", help="evaluate these weights (.pth or run folder) instead of training")
-    p.add_argument("--export", default=str(ROOT / "evloc_jax" / "assets" / "demo_small.pth"),
-                   help="where the trained weights are exported (float16 .pth) and evaluated from")
+    p.add_argument("--export", help="where the trained weights are exported (float16 .pth) and "
+                   "evaluated from (default <workdir>/demo_small.pth)")
     p.add_argument("--out", default="runs/synthetic_small/benchmark", help="results folder")
     p.add_argument("--limit", type=int, help="only the first N samples of each sequence (smoke test)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
@@ -130,14 +133,19 @@ def main() -> int:
     from evloc_jax.pose import report
     from evloc_jax.pose.weights import load_model
 
-    cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
+    config = a.config or str(CONFIG)
+    if a.config is None and a.ckpt and Path(a.ckpt).suffix == ".pth" \
+            and Path(a.ckpt).with_suffix(".toml").is_file():
+        config = str(Path(a.ckpt).with_suffix(".toml"))  # the exported network's own settings
+    cfg = load_config(config, [f"data.root='{a.data}'", *a.overrides])
     # what the config trains and validates on, and the held-out scenes
     simulate(a.data, [*cfg.data.train_sequences, cfg.data.test_sequence, *TEST_SEQUENCES])
     ckpt = a.ckpt
     if ckpt is None:
         if not (Path(a.workdir) / "checkpoints" / "latest").is_dir():
-            train(Path(a.config), a.data, a.workdir, [x for o in a.train_overrides for x in ("--set", o)])
-        ckpt = str(export_half(a.workdir, cfg, Path(a.export), Path(a.config)))
+            train(Path(config), a.data, a.workdir, [x for o in a.train_overrides for x in ("--set", o)])
+        export = Path(a.export or Path(a.workdir) / "demo_small.pth")
+        ckpt = str(export_half(a.workdir, cfg, export, Path(config)))
     model, variables = load_model(ckpt, cfg)
     out = Path(a.out)
     t0 = time.time()
