@@ -73,8 +73,10 @@ def simulate(out_dir: Path, args, representation: str):
     sim = SimulationConfig(**sensor, duration=args.duration, right_camera=False)
     with tqdm(total=sim.duration, disable=args.no_progress, desc="simulate",
               unit="s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}]") as bar:
-        simulate_sequence(out_dir, DEMO_SEQUENCE, sim, seed=args.seed,
-                          progress=lambda ds: bar.update(ds))
+        def advance(ds):  # float steps can sum past the total: clamp (tqdm warns otherwise)
+            bar.update(max(0.0, min(ds, sim.duration - bar.n)))
+
+        simulate_sequence(out_dir, DEMO_SEQUENCE, sim, seed=args.seed, progress=advance)
     return DEMO_SEQUENCE
 
 
