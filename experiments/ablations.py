@@ -13,6 +13,8 @@ Rows (every row: configs/synthetic_small.toml with a reduced budget, seed 0):
   bias_oam_stop         the same with the OAM (its head freshly initialised, the rest from the
                         main run), train.oam_gradient = "stop" (release)
   bias_oam_through      the same with the OAM, train.oam_gradient = "through"
+``--bias-set`` adds config overrides to the biased-label rows (training and test), e.g.
+``"data.crop=[128,160]"`` when ``--bias-init`` was trained on the whole sensor (the shipped chain).
 The one-cycle schedule spans the row's epochs + 100 steps (the release's length), so the lr ends at
 30-45 % of its peak; no validation. Then the evaluation of experiments/synthetic_benchmark.py on
 both held-out scenes (exact labels). ``--max-steps`` caps every row (smoke tests).
@@ -55,7 +57,7 @@ BUDGET = ["train.val_every=1000", "train.keep=1", "train.log_every=10"]
 
 
 def run_row(name: str, data: str, runs: Path, max_steps: int | None, cache: str = "",
-            bias_init: str = "") -> dict:
+            bias_init: str = "", bias_overrides=()) -> dict:
     from synthetic_benchmark import CONFIG, TEST_SEQUENCES, evaluate_sequences, train
 
     from evloc_jax.config import load_config
@@ -72,6 +74,7 @@ def run_row(name: str, data: str, runs: Path, max_steps: int | None, cache: str 
             raise SystemExit(f"row {name} fine-tunes {bias_init}, which has no checkpoints: train "
                              "configs/synthetic_small.toml first or pass --bias-init")
         overrides.append(f"train.init_from='{Path(bias_init) / 'checkpoints'}'")
+        overrides.extend(bias_overrides)
     extra = [a for o in overrides for a in ("--set", o)]
     if max_steps is not None:
         extra += ["--max-steps", str(max_steps)]
@@ -119,6 +122,9 @@ def main() -> int:
     p.add_argument("--max-steps", type=int, help="cap on the training steps of every row")
     p.add_argument("--bias-init", default="runs/synthetic_small",
                    help="run folder that the biased-label rows fine-tune")
+    p.add_argument("--bias-set", dest="bias_overrides", action="append", default=[],
+                   help="config override of the biased-label rows (training and test), e.g. "
+                        "\"data.crop=[128,160]\" for a --bias-init trained on the whole sensor")
     a = p.parse_args()
     names = [r.strip() for r in a.rows.split(",") if r.strip()]
     for n in names:
@@ -130,7 +136,8 @@ def main() -> int:
     runs = Path(a.runs)
     results = []
     for n in names:
-        results.append(run_row(n, a.data, runs, a.max_steps, a.cache, a.bias_init))
+        results.append(run_row(n, a.data, runs, a.max_steps, a.cache, a.bias_init,
+                               a.bias_overrides))
         print(table(results[-1:]).splitlines()[-1], flush=True)
     text = table(results)
     print(text)
