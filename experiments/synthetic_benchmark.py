@@ -3,8 +3,9 @@
     python experiments/synthetic_benchmark.py --data data/synthetic            # everything
     python experiments/synthetic_benchmark.py --data DIR --ckpt evloc_jax/assets/demo_small.pth  # shipped
 
-1. simulates the sequences of ``experiments/synthetic_data.py`` that are missing (training scenes
-   seeds 0..59, the validation scene seed 60, held-out test scenes seeds 100, 101);
+1. simulates the sequences of ``experiments/synthetic_data.py`` that are missing (the config's
+   training scenes, seeds 0..59 and 1000..1239, the validation scene seed 60, held-out test
+   scenes seeds 100, 101);
 2. trains with the project's command, ``evloc train --config configs/synthetic_small.toml --set
    data.root=DIR`` (1 epoch over 300 scenes, ~87 min on 2 cores; skipped when ``--ckpt`` is
    given or the run folder already has checkpoints), and exports the weights as a float16
