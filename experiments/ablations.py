@@ -79,7 +79,7 @@ def run_row(name: str, data: str, runs: Path, max_steps: int | None, cache: str 
     if max_steps is not None:
         extra += ["--max-steps", str(max_steps)]
     if "model.oam=true" in overrides:
-        extra += ["--points-size", "65536"]
+        extra += ["--points-size", "262144"]  # data version 3 maps: ~115 k points in view
     t0 = time.time()
     if not (workdir / "checkpoints" / "latest").is_dir():
         train(CONFIG, data, str(workdir), extra)
