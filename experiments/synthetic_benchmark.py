@@ -132,12 +132,10 @@ def main() -> int:
 
     from evloc_jax.config import load_config
     from evloc_jax.pose import report
-    from evloc_jax.pose.weights import load_model
+    from evloc_jax.pose.weights import config_beside, load_model
 
-    config = a.config or str(CONFIG)
-    if a.config is None and a.ckpt and Path(a.ckpt).suffix == ".pth" \
-            and Path(a.ckpt).with_suffix(".toml").is_file():
-        config = str(Path(a.ckpt).with_suffix(".toml"))  # the exported network's own settings
+    # a .pth's own settings (the TOML exported beside it), else the experiment's
+    config = str(a.config or (a.ckpt and config_beside(a.ckpt)) or CONFIG)
     cfg = load_config(config, [f"data.root='{a.data}'", *a.overrides])
     # what the config trains and validates on, and the held-out scenes
     simulate(a.data, [*cfg.data.train_sequences, cfg.data.test_sequence, *TEST_SEQUENCES])

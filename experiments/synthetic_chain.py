@@ -28,7 +28,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
-CONFIG = ROOT / "configs" / "synthetic_small.toml"
 WHOLE_SENSOR = "[128, 160]"  # (H, W) of SMALL_SENSOR: the crop of stages 4.. and of the export
 
 
@@ -97,7 +96,7 @@ def main() -> int:
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     a = p.parse_args()
 
-    from synthetic_benchmark import export_half, train
+    from synthetic_benchmark import CONFIG, export_half, train
 
     runs = Path(a.runs)
     common = [f"data.cache_dir='{a.cache}'", "data.num_workers=1"]

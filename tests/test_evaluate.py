@@ -285,6 +285,25 @@ def test_load_model_orbax_and_pth(tiny_set, tiny_ckpt, tmp_path):
         load_model(tmp_path, cfg)
 
 
+def test_the_config_of_a_pth_is_the_toml_beside_it(tmp_path):
+    from evloc_jax.config import Config
+    from evloc_jax.pose.weights import config_beside, resolve_config
+
+    pth = tmp_path / "net.pth"
+    pth.write_bytes(b"weights")
+    assert config_beside(pth) is None and resolve_config(pth) == Config()  # no TOML: defaults
+    (tmp_path / "net.toml").write_text("[data]\ncrop = [64, 96]\n")
+    assert config_beside(pth) == tmp_path / "net.toml"
+    assert resolve_config(pth).data.crop == (64, 96)
+    other = tmp_path / "other.toml"
+    other.write_text("[data]\ncrop = [32, 48]\n")
+    assert resolve_config(pth, other).data.crop == (32, 48)  # an explicit config wins
+    assert config_beside(tmp_path / "missing.pth") is None  # not a file
+    (tmp_path / "run.toml").write_text("")
+    (tmp_path / "run").mkdir()
+    assert config_beside(tmp_path / "run") is None  # a run folder has its config inside
+
+
 def test_average_weights_script(tiny_set, tmp_path):
     """experiments/average_weights.py on two checkpoints: the .pth holds their mean."""
     import subprocess

@@ -107,6 +107,14 @@ def load_model(ckpt, cfg=None):
     return model, variables
 
 
+def config_beside(ckpt) -> Path | None:
+    """The TOML beside a checkpoint file with the same stem (``model.pth`` -> ``model.toml``,
+    what ``export`` writes with a ``.pth``), or None when ``ckpt`` is not a file or has none."""
+    path = Path(ckpt)
+    toml = path.with_suffix(".toml")
+    return toml if path.is_file() and toml.is_file() else None
+
+
 def resolve_config(ckpt, config_path=None, overrides=()):
     """The experiment config for a checkpoint: ``config_path`` when given; else the one an orbax
     checkpoint was written with; else, for a ``.pth``, the TOML beside it with the same stem
@@ -114,8 +122,7 @@ def resolve_config(ckpt, config_path=None, overrides=()):
     from evloc_jax.config import Config, config_from_dict, config_to_dict, load_config
 
     path = Path(ckpt)
-    if not config_path and path.is_file() and path.with_suffix(".toml").is_file():
-        config_path = path.with_suffix(".toml")
+    config_path = config_path or config_beside(path)
     if config_path:
         return load_config(config_path, overrides=list(overrides))
     cfg = checkpoint_config(path) if path.is_dir() else Config()
