@@ -47,6 +47,9 @@ class DataConfig:
     # training only, an extension (SPEC 5 is uniform in the box): this share of the training
     # perturbations is scaled by one U(0, 1) factor, so offsets near zero are seen (0 = SPEC)
     small_offset_p: float = 0.0
+    # training only, an extension (SPEC 6 drops them): also supervise the flow of the initial-view
+    # pixels whose point projects outside the true image (geometry/flow_target.py)
+    target_out_of_view: bool = False
     margin: int = 70  # pose indices skipped at each end of a sequence
     window_us: int = 100_000
     crop: tuple[int, int] = (600, 960)  # (H, W) pixels

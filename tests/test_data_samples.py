@@ -206,7 +206,7 @@ def _cfg(root, **kw):
     base = dict(dataset="m3ed", root=str(root), train_sequences=("tiny",),
                 train_cameras=("left", "right"), test_sequence="tiny", test_camera="left",
                 test_perturbations="", perturbation_seed=0, max_rot_deg=5.0, max_trans=0.5,
-                max_z=0.1, small_offset_p=0.0, margin=2, window_us=100_000, crop=(32, 48),
+                max_z=0.1, small_offset_p=0.0, target_out_of_view=False, margin=2, window_us=100_000, crop=(32, 48),
                 local_map_x=(-1.0, 10.0),
                 local_map_y=(-5.0, 5.0), max_depth=10.0, occlusion_kernel=5,
                 occlusion_threshold=3.0, representation="count", augment=True, mirror_p=0.5,
@@ -243,6 +243,18 @@ def test_source_on_a_tiny_m3ed_file(tmp_path):
     norm = [[np.abs(np.asarray(transform_to_params(src.sample(k, epoch=e)["perturbation"])) / BOX).max()
              for k in range(12) for e in range(3)] for src in (small, full)]
     assert np.mean(norm[0]) < 0.75 * np.mean(norm[1]), norm
+    # data.target_out_of_view reaches the training targets only: more supervised pixels there,
+    # the same ones where both are supervised, and test samples keep SPEC 6's target
+    wide = SampleSource(_cfg(tmp_path, target_out_of_view=True, augment=False), "train")
+    added = 0
+    for k in range(12):
+        a, b = full.sample(k, epoch=0), wide.sample(k, epoch=0)
+        assert (a["mask"] <= b["mask"]).all()
+        np.testing.assert_array_equal(a["flow"][a["mask"]], b["flow"][a["mask"]])
+        added += int(b["mask"].sum() - a["mask"].sum())
+    assert added > 0
+    wide_test = SampleSource(_cfg(tmp_path, target_out_of_view=True), "test")
+    np.testing.assert_array_equal(wide_test.sample(0)["mask"], s["mask"])
 
 
 def test_source_through_the_loader_and_empty_windows(tmp_path):

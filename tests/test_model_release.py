@@ -239,3 +239,32 @@ def test_narrow_encoders_round_trip(tmp_path):
                                   np.asarray(model2.apply(v2, d, e, iters=2).flow_up))
     with pytest.raises(ValueError, match="encoder_widths"):
         RAFTConfig(encoder_widths=(16, 24))
+
+
+def test_fine_tuning_starts_from_a_pth(tmp_path):
+    """train.init_from = a .pth (the authors' or an export): load_weights gives the exported
+    params (float16 export -> float32), and a model of other widths is refused."""
+    from evloc_jax.training.checkpoint import load_weights
+
+    cfg = RAFTConfig(feature_dim=32, hidden_dim=16, context_dim=16, corr_levels=2,
+                     context_norm="instance", encoder_widths=(16, 24, 40))
+    model = EventDepthRAFT(cfg)
+    trained = init_variables(model, jax.random.PRNGKey(6))
+    fresh = init_variables(model, jax.random.PRNGKey(7))
+    sd = release.variables_to_state_dict(trained, cfg)
+    sd = {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in sd.items()}
+    path = tmp_path / "half.pth"
+    release.write_state_dict(path, sd)
+    params, _ = load_weights(path, fresh["params"], {})
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(trained["params"])):
+        assert a.dtype == jnp.float32
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)
+    assert not np.allclose(np.asarray(jax.tree.leaves(fresh["params"])[0]),
+                           np.asarray(jax.tree.leaves(params)[0]))
+    other = init_variables(EventDepthRAFT(RAFTConfig(feature_dim=32, hidden_dim=16, context_dim=16,
+                                                     corr_levels=2, context_norm="instance")),
+                           jax.random.PRNGKey(8))
+    with pytest.raises(ValueError, match="array|fit"):
+        load_weights(path, other["params"], {})
+    with pytest.raises(FileNotFoundError, match="no such .pth"):
+        load_weights(tmp_path / "missing.pth", fresh["params"], {})

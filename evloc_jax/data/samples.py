@@ -38,7 +38,7 @@ def points_bucket(n: int, minimum: int = 1024) -> int:
 def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop, offset,
              do_mirror: bool = False, angle: float = 0.0, max_depth: float = 10.0,
              kernel: int = 5, threshold: float = 3.0,
-             points_size: int | None = None) -> dict[str, np.ndarray]:
+             points_size: int | None = None, out_of_view: bool = False) -> dict[str, np.ndarray]:
     """One sample from full-resolution inputs.
 
     Args:
@@ -51,6 +51,8 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
       points_size: when given, also return the augmented points padded to this many rows
         (``points`` (P, 3), ``valid`` (P,)), which the OAM needs to recompute targets; points
         behind the camera are dropped first; more than P points left is a ValueError.
+      out_of_view: the target also covers points that leave the crop in the true view
+        (``target_flow``'s option; ``data.target_out_of_view``, training only).
     Returns: events (h, w, C) float32, depth (h, w, 1) float32 = filtered depth / max_depth, flow
       (h, w, 2) float32 pixels, mask (h, w) bool, intrinsics (4,) float32 of the crop (after
       augmentation), perturbation (4, 4) float32 [, points, valid].
@@ -75,7 +77,8 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
     pts[:n] = points
     valid = np.arange(m) < n
     ft = target_flow(pts, valid, np.asarray(S, np.float32), Intrinsics(*intr_crop),
-                            ch, cw, kernel=int(kernel), threshold=float(threshold))
+                            ch, cw, kernel=int(kernel), threshold=float(threshold),
+                            out_of_view=bool(out_of_view))
     depth = np.asarray(ft.depth)
     if not (depth > 0).any():
         raise EmptyViewError(f"no map point is visible from the initial pose inside the "
@@ -294,7 +297,8 @@ class SampleSource:
             out = assemble(frame, points, intr, S, crop=cfg.crop, offset=offset,
                            do_mirror=do_mirror, angle=angle, max_depth=cfg.max_depth,
                            kernel=cfg.occlusion_kernel, threshold=cfg.occlusion_threshold,
-                           points_size=self.points_size)
+                           points_size=self.points_size,
+                           out_of_view=self.split == "train" and cfg.target_out_of_view)
             view_ok = True
         except EmptyViewError:
             ch, cw = cfg.crop

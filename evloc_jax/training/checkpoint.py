@@ -160,13 +160,16 @@ def load_weights(path: str | Path, params, batch_stats):
 
     path: a run's ``checkpoints`` folder (its ``best``, else its ``latest``), or one of those two
     folders itself (its newest readable step: ``.../checkpoints/latest`` starts from where a run
-    stopped rather than from its best validation).
+    stopped rather than from its best validation), or a release-layout ``.pth`` file (the
+    authors' or ``models.release.export``'s; float16 weights become float32).
     params, batch_stats: templates of the current model (fresh initialisation). Every module of
     the checkpoint must exist in the model with the same shapes; modules of the model that the
     checkpoint lacks (e.g. the OAM's ``offset_head`` when fine-tuning a plain RAFT with the OAM)
     keep their initialisation, with a ``FreshModulesWarning`` naming them.
     """
     path = Path(path)
+    if path.suffix == ".pth":
+        return _load_release_weights(path, params, batch_stats)
     folders = [path / "best", path / "latest"]
     if not any(f.is_dir() for f in folders):
         folders = [path]  # a best/ or latest/ folder itself
@@ -195,3 +198,22 @@ def load_weights(path: str | Path, params, batch_stats):
             return new_params, new_stats
     raise FileNotFoundError(f"train.init_from = {path}: no readable checkpoint under {path}/best, "
                             f"{path}/latest or {path} itself")
+
+
+def _load_release_weights(path: Path, params, batch_stats):
+    """``load_weights`` from a release ``.pth``: its network (inferred from the file) must have
+    this model's shapes, module by module; modules it lacks keep their initialisation."""
+    from evloc_jax.models import release  # noqa: PLC0415 (lazy: the reader is only needed here)
+
+    if not path.is_file():
+        raise FileNotFoundError(f"train.init_from = {path}: no such .pth file")
+    _, variables = release.load(path)
+    new_params, fresh = _merge_modules(dict(params), dict(variables["params"]), path)
+    if len(fresh) == len(new_params):
+        raise ValueError(f"{path}: no module of the .pth is in this model")
+    new_stats, _ = _merge_modules(dict(batch_stats or {}), dict(variables.get("batch_stats", {})),
+                                  path)
+    if fresh:
+        warnings.warn(f"train.init_from = {path}: modules {', '.join(fresh)} are not in the .pth "
+                      "and keep their fresh initialisation", FreshModulesWarning, stacklevel=3)
+    return new_params, new_stats
