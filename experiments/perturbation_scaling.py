@@ -27,6 +27,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from synthetic_benchmark import CONFIG_HELP, experiment_config  # noqa: E402
 
 ROWS = (("full", 1.0, 1.0), ("t only", 1.0, 0.0), ("r only", 0.0, 1.0), ("half", 0.5, 0.5),
         ("tiny", 0.02, 0.02))
@@ -57,7 +60,7 @@ def affine_residual(residual, mask):
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="run folder, checkpoints/latest or .pth")
-    p.add_argument("--config", default=str(ROOT / "configs" / "synthetic_small.toml"))
+    p.add_argument("--config", help=CONFIG_HELP)
     p.add_argument("--data", default="data/synthetic", help="folder of the simulated sequences")
     p.add_argument("--iters", type=int, default=12)
     p.add_argument("--threshold", type=float, default=8.0, help="PnP inlier threshold, px")
@@ -75,7 +78,7 @@ def main() -> int:
     from evloc_jax.pose.evaluate import evaluate, model_predictor
     from evloc_jax.pose.weights import load_model
 
-    cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
+    cfg = load_config(experiment_config(a.ckpt, a.config), [f"data.root='{a.data}'", *a.overrides])
     source_csv = perturbation_path(cfg.data)
     if not source_csv.exists():
         p.error(f"perturbation file {source_csv} does not exist: run evloc evaluate once, or set "

@@ -39,6 +39,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from synthetic_benchmark import CONFIG_HELP, experiment_config  # noqa: E402
 
 
 MIN_PIXELS = 10  # supervised pixels a sample needs before its flow is fitted or rescaled
@@ -95,7 +98,7 @@ def scale_parallax(flow, inv_depth, mask, s):
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="run folder or .pth")
-    p.add_argument("--config", default=str(ROOT / "configs" / "synthetic_small.toml"))
+    p.add_argument("--config", help=CONFIG_HELP)
     p.add_argument("--data", default="data/synthetic", help="folder of the simulated sequences")
     p.add_argument("--threshold", type=float, default=8.0, help="PnP max reprojection error, px")
     p.add_argument("--noise", type=float, nargs="*", default=[4.0, 8.0], help="sigmas, px")
@@ -118,7 +121,7 @@ def main() -> int:
     from evloc_jax.pose.weights import load_model
     from evloc_jax.training.pose_loss import R_UNIT, T_UNIT, implied_pose_error
 
-    cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
+    cfg = load_config(experiment_config(a.ckpt, a.config), [f"data.root='{a.data}'", *a.overrides])
     cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, max_reproj_error=a.threshold))
     model, variables = load_model(a.ckpt, cfg)
     net = memoised(model_predictor(model, variables, cfg.eval.iters))  # shared by the model rows

@@ -38,6 +38,17 @@ TEST_SEQUENCES = ("synth_test_0", "synth_test_1")
 CONFIG = ROOT / "configs" / "synthetic_small.toml"
 
 
+CONFIG_HELP = "experiment TOML (default: the .toml beside a --ckpt .pth, else configs/synthetic_small.toml)"
+
+
+def experiment_config(ckpt: str | None, config: str | None = None) -> str:
+    """``config`` when given; else a ``.pth`` checkpoint's own settings (the TOML exported beside
+    it, ``pose.weights.config_beside``); else the experiment's ``configs/synthetic_small.toml``."""
+    from evloc_jax.pose.weights import config_beside
+
+    return str(config or (ckpt and config_beside(ckpt)) or CONFIG)
+
+
 def perturbation_csv(sequence: str) -> Path:
     return ROOT / "experiments" / "perturbations" / f"{sequence}_left.csv"
 
@@ -114,8 +125,7 @@ def proof_lines(summary: dict) -> tuple[list[str], bool]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="data/synthetic", help="folder of the simulated sequences")
-    p.add_argument("--config", help="experiment TOML (default: the .toml beside a --ckpt .pth, "
-                   "else configs/synthetic_small.toml)")
+    p.add_argument("--config", help=CONFIG_HELP)
     p.add_argument("--workdir", default="runs/synthetic_small", help="training run folder")
     p.add_argument("--train-set", dest="train_overrides", action="append", default=[],
                    help="config override for training only, e.g. \"data.cache_dir='DIR'\"")
@@ -132,10 +142,9 @@ def main() -> int:
 
     from evloc_jax.config import load_config
     from evloc_jax.pose import report
-    from evloc_jax.pose.weights import config_beside, load_model
+    from evloc_jax.pose.weights import load_model
 
-    # a .pth's own settings (the TOML exported beside it), else the experiment's
-    config = str(a.config or (a.ckpt and config_beside(a.ckpt)) or CONFIG)
+    config = experiment_config(a.ckpt, a.config)
     cfg = load_config(config, [f"data.root='{a.data}'", *a.overrides])
     # what the config trains and validates on, and the held-out scenes
     simulate(a.data, [*cfg.data.train_sequences, cfg.data.test_sequence, *TEST_SEQUENCES])

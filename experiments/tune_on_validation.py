@@ -21,12 +21,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from synthetic_benchmark import CONFIG_HELP, experiment_config  # noqa: E402
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="run folder or .pth to evaluate")
-    p.add_argument("--config", default=str(ROOT / "configs" / "synthetic_small.toml"))
+    p.add_argument("--config", help=CONFIG_HELP)
     p.add_argument("--data", default="data/synthetic", help="folder of the simulated sequences")
     p.add_argument("--iters", type=int, nargs="+", default=[6, 12, 24])
     p.add_argument("--thresholds", type=float, nargs="+", default=[1, 2, 3, 5, 8])
@@ -41,7 +44,7 @@ def main() -> int:
     from evloc_jax.pose.pnp import PnPOptions
     from evloc_jax.pose.weights import load_model
 
-    cfg = load_config(a.config, [f"data.root='{a.data}'", *a.overrides])
+    cfg = load_config(experiment_config(a.ckpt, a.config), [f"data.root='{a.data}'", *a.overrides])
     model, variables = load_model(a.ckpt, cfg)
     print(f"validation: {cfg.data.test_sequence} ({cfg.data.test_camera}), "
           f"perturbations {cfg.data.test_perturbations}, weights {a.ckpt}")

@@ -52,3 +52,19 @@ def test_whole_sensor_config_changes_only_the_crop(chain, tmp_path):
     assert load_config(path).data.crop == (128, 160)
     with pytest.raises(ValueError, match="one 'crop"):
         chain.whole_sensor_config(text + "crop = [1, 2]\n")
+
+
+def test_experiment_scripts_read_the_config_beside_a_pth(tmp_path):
+    """--config wins; else a .pth's own .toml (the shipped checkpoint's whole-sensor crop); else
+    configs/synthetic_small.toml. perturbation_scaling, pnp_sensitivity and tune_on_validation
+    use the same rule as synthetic_benchmark."""
+    bench = import_experiment("synthetic_benchmark")
+    shipped = REPO_ROOT / "evloc_jax" / "assets" / "demo_small.pth"
+    assert bench.experiment_config(str(shipped)) == str(shipped.with_suffix(".toml"))
+    assert bench.experiment_config(str(shipped), "other.toml") == "other.toml"
+    bare = tmp_path / "bare.pth"
+    bare.write_bytes(b"")
+    assert bench.experiment_config(str(bare)) == str(bench.CONFIG)
+    assert bench.experiment_config(None) == str(bench.CONFIG)
+    for name in ("perturbation_scaling", "pnp_sensitivity", "tune_on_validation"):
+        assert import_experiment(name).experiment_config is bench.experiment_config
