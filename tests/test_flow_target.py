@@ -43,15 +43,22 @@ def test_identity_gives_zero_flow_and_empty_mask():
     assert (np.asarray(out.depth) > 0).sum() > 500
 
 
+def shifted_plane(Z, du, dv, margin=0):
+    """(points, valid, S): the plane at depth Z (``margin`` px wider than the view on every side)
+    and a sideways translation that moves it by (du, dv) px, padded to the 4000 points of
+    scene() with invalid NaN slots (shares the compiled functions)."""
+    t = np.array([du * Z / INTR.fx, dv * Z / INTR.fy, 0.0])
+    S = np.asarray(se3.make_transform(np.eye(3), t), np.float32)
+    pts = plane(Z, margin=margin)
+    valid = np.r_[np.ones(len(pts), bool), np.zeros(4000 - len(pts), bool)]
+    pts = np.concatenate([pts, np.full((4000 - len(pts), 3), np.nan, np.float32)])
+    return pts, valid, S
+
+
 def test_pure_translation_gives_the_analytic_flow():
     Z = 3.0
     du, dv = 5, 3  # pixels: f * t / Z
-    t = np.array([du * Z / INTR.fx, dv * Z / INTR.fy, 0.0])
-    S = np.asarray(se3.make_transform(np.eye(3), t), np.float32)
-    pts = plane(Z)
-    # Padded to the 4000 points of scene() with invalid slots (shares the compiled functions).
-    valid = np.r_[np.ones(len(pts), bool), np.zeros(4000 - len(pts), bool)]
-    pts = np.concatenate([pts, np.full((4000 - len(pts), 3), np.nan, np.float32)])
+    pts, valid, S = shifted_plane(Z, du, dv)
     out = target_flow(pts, valid, S, INTR, H, W)
     # X_init = X_true - t: the point at true pixel (c, r) sits at (c - 5, r - 3) initially, so the
     # initial pixels of columns 0..W-6 and rows 0..H-4 all have flow (5, 3) and nothing else does.
@@ -71,11 +78,7 @@ def test_out_of_view_keeps_the_flows_that_leave_the_image():
     # columns and 3 rows); out_of_view keeps them all, with the same flow, the floor of a
     # projection outside the image.
     Z, du, dv = 3.0, 5, 3
-    t = np.array([du * Z / INTR.fx, dv * Z / INTR.fy, 0.0])
-    S = np.asarray(se3.make_transform(np.eye(3), t), np.float32)
-    pts = plane(Z, margin=8)
-    valid = np.r_[np.ones(len(pts), bool), np.zeros(4000 - len(pts), bool)]
-    pts = np.concatenate([pts, np.full((4000 - len(pts), 3), np.nan, np.float32)])
+    pts, valid, S = shifted_plane(Z, du, dv, margin=8)
     spec = target_flow(pts, valid, S, INTR, H, W)
     expected = np.zeros((H, W), bool)
     expected[: H - dv, : W - du] = True
@@ -88,7 +91,7 @@ def test_out_of_view_keeps_the_flows_that_leave_the_image():
         np.testing.assert_array_equal(out.depth, spec.depth)
     # the other way (-5, -3): the points leave through the left and top, where the floor of a
     # negative coordinate differs from truncation; a moved point keeps flow (-5, -3) exactly
-    S_back = np.asarray(se3.make_transform(np.eye(3), -t), np.float32)
+    _, _, S_back = shifted_plane(Z, -du, -dv, margin=8)
     back = target_flow(pts, valid, S_back, INTR, H, W, out_of_view=True)
     assert np.asarray(back.mask).all()
     np.testing.assert_array_equal(np.asarray(back.flow).reshape(-1, 2), np.tile([-du, -dv], (H * W, 1)))
