@@ -51,6 +51,21 @@ def test_preprocess_writes_resumes_and_matches(tmp_path):
         single, empty = event_frame(seq.event_window(i), "ts", 48, 64)
         assert not empty and abs(cached.max() - 1.0) < 1e-6
         np.testing.assert_allclose(cached, single, rtol=1e-6, atol=1e-7)
+    # the cache records its event window and local-map box: other settings are refused, clearly
+    import json
+
+    from evloc_jax.data.samples import SampleSource
+
+    recorded = json.loads((tmp_path / "cache" / cache.SETTINGS_FILE).read_text())
+    assert recorded == {"window_us": 100_000, "local_map_x": [-1.0, 10.0], "local_map_y": [-5.0, 5.0]}
+    SampleSource(ts_cfg, "test")  # the same settings read the cache
+    short = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=4,
+                 representation="ts", window_us=50_000)
+    with pytest.raises(ValueError, match=r"window_us = 100000 there, 50000 here.*another data.cache_dir"):
+        SampleSource(short, "train")
+    with pytest.raises(ValueError, match="window_us"):
+        preprocess(short, chunk=4, progress=False)
+    SampleSource(_cfg(root, cache_dir="", window_us=50_000), "test")  # no cache: no check
 
 
 def test_evloc_preprocess_command(tmp_path, capsys):

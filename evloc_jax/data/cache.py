@@ -4,14 +4,52 @@
 frames, (H, W, C) float32, normalised) or ``local_map`` ((N, 3) camera-frame points, float32 or
 float16). One file per pose makes the cache resumable item by item; every file is written to a
 temporary name in the same folder, then renamed, so a file that exists is complete.
+
+``<cache_dir>/settings.json`` records the data settings that shape the cached items but not their
+paths (``SETTINGS``: the event window, the local-map box). ``evloc preprocess`` writes it and
+reading samples checks it, so a cache made with another window is an error instead of frames of
+the wrong length; a cache without the file (older ones) is read as it is.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 import numpy as np
+
+SETTINGS = ("window_us", "local_map_x", "local_map_y")
+SETTINGS_FILE = "settings.json"
+
+
+def settings_of(cfg) -> dict:
+    """The ``SETTINGS`` of a data config (a DataConfig or an object with the same fields)."""
+    return {k: (list(v) if isinstance(v, (tuple, list)) else v)
+            for k in SETTINGS for v in [getattr(cfg, k)]}
+
+
+def check_settings(cfg, *, write: bool = False) -> None:
+    """ValueError when ``cfg.cache_dir`` was filled with other ``SETTINGS`` than ``cfg``'s.
+    ``write``: record ``cfg``'s settings when the cache has none yet (``evloc preprocess``)."""
+    path = Path(cfg.cache_dir) / SETTINGS_FILE
+    want = settings_of(cfg)
+    if path.exists():
+        try:
+            have = json.loads(path.read_text())
+        except ValueError as err:
+            raise ValueError(f"{path} is damaged ({err}); delete it and rerun `evloc preprocess`") from None
+        diff = [f"{k} = {have.get(k)!r} there, {want[k]!r} here" for k in SETTINGS
+                if have.get(k) != want[k]]
+        if diff:
+            raise ValueError(f"the cache {cfg.cache_dir} was made with other data settings "
+                             f"({'; '.join(diff)}): use another data.cache_dir for these settings "
+                             "(and `evloc preprocess` it), or data.cache_dir = '' for no cache")
+    elif write:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(want, indent=1) + "\n")
+        os.replace(tmp, path)
 
 
 def item_path(cache_dir: str | os.PathLike, sequence: str, camera: str, kind: str,

@@ -64,6 +64,7 @@ def preprocess(cfg, *, split: str = "all", map_dtype: str = "float32", chunk: in
         raise ValueError("representation 'grayscale' has nothing to preprocess (images are read "
                          "directly); choose an event representation")
     rep = cfg.representation
+    cache.check_settings(cfg, write=True)
     jobs = plan(cfg, split)
     total = sum(len(r) for *_, r in jobs)
     stats = {"frames": 0, "maps": 0, "skipped": 0, "empty_windows": 0}

@@ -203,6 +203,8 @@ class SampleSource:
         if split not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
         self.cfg, self.split = cfg, split
+        if getattr(cfg, "cache_dir", None):
+            cache.check_settings(cfg)
         self.sequences = list(cfg.train_sequences) if split == "train" else [cfg.test_sequence]
         self._readers = {}
         counts = {s: self.reader(s).num_poses for s in self.sequences}
