@@ -25,8 +25,11 @@ SETTINGS_FILE = "settings.json"
 
 def settings_of(cfg) -> dict:
     """The ``SETTINGS`` of a data config (a DataConfig or an object with the same fields)."""
-    return {k: (list(v) if isinstance(v, (tuple, list)) else v)
-            for k in SETTINGS for v in [getattr(cfg, k)]}
+    out = {}
+    for key in SETTINGS:
+        value = getattr(cfg, key)
+        out[key] = list(value) if isinstance(value, (tuple, list)) else value  # as JSON reads it
+    return out
 
 
 def check_settings(cfg, *, write: bool = False) -> None:

@@ -185,17 +185,9 @@ def load_weights(path: str | Path, params, batch_stats):
                 warnings.warn(f"checkpoint {folder / str(step)} is unreadable ({err}); trying older",
                               CheckpointFallbackWarning, stacklevel=2)
                 continue
-            where = folder / str(step)
-            new_params, fresh = _merge_modules(dict(params), dict(restored.state["params"]), where)
-            if len(fresh) == len(new_params):
-                raise ValueError(f"{where}: no module of the checkpoint is in this model")
-            new_stats, _ = _merge_modules(dict(batch_stats or {}),
-                                          dict(restored.state["batch_stats"] or {}), where)
-            if fresh:
-                warnings.warn(f"train.init_from = {path}: modules {', '.join(fresh)} are not in "
-                              "the checkpoint and keep their fresh initialisation",
-                              FreshModulesWarning, stacklevel=2)
-            return new_params, new_stats
+            return _fill_modules(params, batch_stats, restored.state["params"],
+                                 restored.state["batch_stats"], folder / str(step), path,
+                                 "the checkpoint", stacklevel=3)
     raise FileNotFoundError(f"train.init_from = {path}: no readable checkpoint under {path}/best, "
                             f"{path}/latest or {path} itself")
 
@@ -208,12 +200,22 @@ def _load_release_weights(path: Path, params, batch_stats):
     if not path.is_file():
         raise FileNotFoundError(f"train.init_from = {path}: no such .pth file")
     _, variables = release.load(path)
-    new_params, fresh = _merge_modules(dict(params), dict(variables["params"]), path)
+    return _fill_modules(params, batch_stats, variables["params"], variables.get("batch_stats"),
+                         path, path, "the .pth", stacklevel=4)
+
+
+def _fill_modules(params, batch_stats, got_params, got_stats, where, init_from, source: str, *,
+                  stacklevel: int):
+    """``load_weights``' merge: the model's params and batch_stats filled module by module from
+    the restored ones (``where`` names them in errors); at least one module must be shared, and
+    the modules the model keeps fresh are named in a ``FreshModulesWarning`` (``stacklevel``:
+    pointing at ``load_weights``' caller)."""
+    new_params, fresh = _merge_modules(dict(params), dict(got_params), where)
     if len(fresh) == len(new_params):
-        raise ValueError(f"{path}: no module of the .pth is in this model")
-    new_stats, _ = _merge_modules(dict(batch_stats or {}), dict(variables.get("batch_stats", {})),
-                                  path)
+        raise ValueError(f"{where}: no module of {source} is in this model")
+    new_stats, _ = _merge_modules(dict(batch_stats or {}), dict(got_stats or {}), where)
     if fresh:
-        warnings.warn(f"train.init_from = {path}: modules {', '.join(fresh)} are not in the .pth "
-                      "and keep their fresh initialisation", FreshModulesWarning, stacklevel=3)
+        warnings.warn(f"train.init_from = {init_from}: modules {', '.join(fresh)} are not in "
+                      f"{source} and keep their fresh initialisation", FreshModulesWarning,
+                      stacklevel=stacklevel)
     return new_params, new_stats
