@@ -85,6 +85,7 @@ class ModelConfig:
     remat: bool = False  # rematerialise update iterations (less memory, more compute)
     context_norm: str = "batch"  # "batch" (release) | "instance" (no batch statistics)
     encoder_widths: tuple[int, int, int] = (64, 96, 128)  # encoder stages at 1/2, 1/4, 1/8 (RAFT's)
+    confidence: bool = False  # the confidence head (an extension; models/confidence.py)
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,16 @@ class TrainConfig:
     # > 0: the pose loss fits only the pixels whose flow error is below this many pixels (as
     # RANSAC keeps its inliers); 0: every supervised pixel
     pose_loss_inlier_px: float = 0.0
+    # with model.confidence: the head's loss (binary cross-entropy of "end-point error below
+    # confidence_px" over the depth pixels; unsupervised pixels count as not accurate) is added
+    # with confidence_weight
+    confidence_weight: float = 1.0
+    confidence_px: float = 3.0
+    # in (0, 1): label instead the pixels below their sample's error quantile (a ranking within
+    # each sample); 0: the absolute confidence_px
+    confidence_quantile: float = 0.0
+    # true: train only the confidence head (the flow network is frozen: a read-out of a trained one)
+    freeze_flow: bool = False
     workdir: str = "runs/default"
     keep: int = 3  # latest checkpoints kept
     val_every: int = 1  # epochs between validations
@@ -122,6 +133,9 @@ class EvalConfig:
     # 1 = SPEC 10 (one flow + PnP). n > 1 (an extension, not in the paper): re-project the map at
     # the estimate and run flow + PnP again, n - 1 more times (evaluate.py)
     passes: int = 1
+    # 1 = SPEC 10 (PnP on every depth pixel). < 1 (an extension, needs model.confidence): PnP only on
+    # this share of each sample's depth pixels, those the confidence head trusts most
+    confident_share: float = 1.0
     # (H, W) of the centred test crop, pixels; empty: data.crop. The network is fully convolutional
     # (without the OAM, whose FC fixes the size), so it can be tested on more of the image than it
     # was trained on: a wider view separates rotation from translation better (docs/results.md)
@@ -250,6 +264,21 @@ def _validate(cfg: Config, source: str) -> None:
                          "true (the OAM's targets change per iteration); set one of them off")
     if not 0.0 < cfg.train.warmup < 1.0:
         raise ValueError(f"{source}: train.warmup = {cfg.train.warmup} must lie in (0, 1)")
+    if not 0.0 < cfg.eval.confident_share <= 1.0:
+        raise ValueError(f"{source}: eval.confident_share = {cfg.eval.confident_share} must lie in "
+                         "(0, 1] (1 = every depth pixel goes to PnP, SPEC 10)")
+    if cfg.eval.confident_share < 1.0 and not cfg.model.confidence:
+        raise ValueError(f"{source}: eval.confident_share = {cfg.eval.confident_share} needs the "
+                         "confidence head: set model.confidence = true (and weights that have it)")
+    if cfg.train.freeze_flow and not cfg.model.confidence:
+        raise ValueError(f"{source}: train.freeze_flow = true trains only the confidence head; set "
+                         "model.confidence = true")
+    if not 0.0 <= cfg.train.confidence_quantile < 1.0:
+        raise ValueError(f"{source}: train.confidence_quantile = {cfg.train.confidence_quantile} "
+                         "must lie in [0, 1) (0 = the absolute train.confidence_px)")
+    if cfg.train.confidence_weight < 0.0 or cfg.train.confidence_px <= 0.0:
+        raise ValueError(f"{source}: train.confidence_weight must be >= 0 and train.confidence_px "
+                         f"> 0 pixels, got {cfg.train.confidence_weight} and {cfg.train.confidence_px}")
 
 
 def config_from_dict(raw: dict, source: str = "<dict>") -> Config:

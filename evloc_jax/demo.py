@@ -107,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(cfg, data=data)
     model, variables = load_model(ckpt, cfg)
     iters = cfg.eval.iters if args.iters is None else int(args.iters)
-    result = evaluate(cfg, model_predictor(model, variables, iters), out_dir=out,
+    predict = model_predictor(model, variables, iters, cfg.eval.confident_share)
+    result = evaluate(cfg, predict, out_dir=out,
                       overlays=args.overlays, progress=not args.no_progress,
                       title=f"evloc demo: simulated held-out sequence (seed {args.seed}), {ckpt.name}, "
                             f"{iters} iterations")

@@ -74,6 +74,60 @@ def leaving_pixels(pred, kept_flow, leaving) -> tuple[float, float, float]:
             float(shortfall[leaving].mean()) if leaving.any() else float("nan"))
 
 
+def heldout_flows(cfg, model, variables, iters: int) -> dict:
+    """The network's flow on the held-out samples (``TEST_SEQUENCES``, their fixed perturbations,
+    centred crop) and what they are judged against, stacked over the samples:
+    pred (N, H, W, 2) px; spec_flow / spec_mask: SPEC 6's target; kept_flow / kept_mask: the
+    target with every flow kept (``out_of_view=True``); depth (N, H, W) in [0, 1] (times
+    ``data.max_depth`` = metres); S_true (N, 4, 4) float64; intrinsics (N, 4); with the
+    confidence head also confidence (N, H, W) logits."""
+    import numpy as np
+
+    from evloc_jax.data import augment
+    from evloc_jax.data.samples import SampleSource, assemble
+    from evloc_jax.geometry.se3 import params_to_transform
+    from evloc_jax.pose.localize import predict_flow, predict_flow_confidence
+
+    spec, kept, S_true = [], [], []
+    for seq in TEST_SEQUENCES:
+        data = dataclasses.replace(cfg.data, test_sequence=seq,
+                                   test_perturbations=str(perturbation_csv(seq)))
+        source = SampleSource(data, "test")
+        for k in range(len(source)):
+            frame, points, intr, _, _ = source.inputs(source.ids[k])
+            S = np.asarray(params_to_transform(np.asarray(source.perturbations[k], np.float32)),
+                           np.float32)
+            offset = augment.crop_offset(frame.shape[0], frame.shape[1], data.crop, None)
+            common = dict(crop=data.crop, offset=offset, max_depth=data.max_depth,
+                          kernel=data.occlusion_kernel, threshold=data.occlusion_threshold)
+            spec.append(assemble(frame, points, intr, S, **common))
+            kept.append(assemble(frame, points, intr, S, out_of_view=True, **common))
+            S_true.append(S.astype(np.float64))
+    with_confidence = bool(getattr(model.config, "confidence", False))
+    batch = int(cfg.data.batch_size)
+    pred, confidence = [], []
+    for i in range(0, len(spec), batch):
+        chunk = spec[i:i + batch]
+        chunk = chunk + [chunk[-1]] * (batch - len(chunk))  # one compiled shape
+        depth_in = np.stack([c["depth"] for c in chunk])
+        events = np.stack([c["events"] for c in chunk])
+        n = min(batch, len(spec) - i)
+        if with_confidence:
+            flow, conf = predict_flow_confidence(model, variables, depth_in, events, iters=iters)
+            confidence.append(conf[:n])
+        else:
+            flow = predict_flow(model, variables, depth_in, events, iters=iters)
+        pred.append(np.asarray(flow)[:n])
+    stack = lambda items, key: np.stack([s[key] for s in items])
+    out = {"pred": np.concatenate(pred), "spec_flow": stack(spec, "flow"),
+           "spec_mask": stack(spec, "mask"), "kept_flow": stack(kept, "flow"),
+           "kept_mask": stack(kept, "mask"), "depth": stack(spec, "depth")[..., 0],
+           "S_true": np.stack(S_true), "intrinsics": stack(spec, "intrinsics")}
+    if with_confidence:
+        out["confidence"] = np.concatenate(confidence)
+    return out
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="run folder, checkpoints/latest or .pth")
@@ -90,61 +144,32 @@ def main() -> int:
     import numpy as np
 
     from evloc_jax.config import load_config
-    from evloc_jax.data.samples import SampleSource, assemble
-    from evloc_jax.data import augment
-    from evloc_jax.geometry.se3 import params_to_transform
     from evloc_jax.pose.errors import pose_error
-    from evloc_jax.pose.localize import predict_flow
     from evloc_jax.pose.pnp import PnPOptions, solve_pnp_batch
     from evloc_jax.pose.weights import load_model
 
     cfg = load_config(experiment_config(a.ckpt, a.config), [f"data.root='{a.data}'", *a.overrides])
     model, variables = load_model(a.ckpt, cfg)
-    spec, kept, S_true, intrinsics = [], [], [], []
-    for seq in TEST_SEQUENCES:
-        data = dataclasses.replace(cfg.data, test_sequence=seq,
-                                   test_perturbations=str(perturbation_csv(seq)))
-        source = SampleSource(data, "test")
-        for k in range(len(source)):
-            frame, points, intr, _, _ = source.inputs(source.ids[k])
-            S = np.asarray(params_to_transform(np.asarray(source.perturbations[k], np.float32)),
-                           np.float32)
-            offset = augment.crop_offset(frame.shape[0], frame.shape[1], data.crop, None)
-            common = dict(crop=data.crop, offset=offset, max_depth=data.max_depth,
-                          kernel=data.occlusion_kernel, threshold=data.occlusion_threshold)
-            spec.append(assemble(frame, points, intr, S, **common))
-            kept.append(assemble(frame, points, intr, S, out_of_view=True, **common))
-            S_true.append(S.astype(np.float64))
-            intrinsics.append(spec[-1]["intrinsics"])
-    batch = int(cfg.data.batch_size)
-    pred = []
-    for i in range(0, len(spec), batch):
-        chunk = spec[i:i + batch]
-        chunk = chunk + [chunk[-1]] * (batch - len(chunk))  # one compiled shape
-        out = predict_flow(model, variables, np.stack([c["depth"] for c in chunk]),
-                           np.stack([c["events"] for c in chunk]), iters=a.iters)
-        pred.append(np.asarray(out)[:min(batch, len(spec) - i)])
-    pred = np.concatenate(pred)
-    stack = lambda items, key: np.stack([s[key] for s in items])
-    spec_mask, kept_mask, kept_flow = stack(spec, "mask"), stack(kept, "mask"), stack(kept, "flow")
-    depth = stack(spec, "depth")[..., 0]
+    h = heldout_flows(cfg, model, variables, a.iters)
+    pred, spec_mask, kept_mask, kept_flow, depth = (h[k] for k in ("pred", "spec_mask", "kept_mask",
+                                                                   "kept_flow", "depth"))
     leaving = kept_mask & ~spec_mask
 
-    print(f"{len(spec)} held-out samples ({', '.join(TEST_SEQUENCES)}), weights {a.ckpt}, "
+    print(f"{len(pred)} held-out samples ({', '.join(TEST_SEQUENCES)}), weights {a.ckpt}, "
           f"{a.iters} iterations; mean flow in the {a.band} px border bands [px]")
     print(f"{'':36s}{'du left':>9s}{'du right':>9s}{'dv top':>9s}{'dv bottom':>10s}")
-    rows = (("target, SPEC 6 (seen in both views)", stack(spec, "flow"), spec_mask),
+    rows = (("target, SPEC 6 (seen in both views)", h["spec_flow"], spec_mask),
             ("target, every flow kept", kept_flow, kept_mask),
             ("network, every depth pixel", pred, depth > 0))
     for name, flow, mask in rows:
         print(f"{name:36s}" + "".join(f"{x:+9.2f}" for x in border_means(flow, mask, a.band)))
     share, epe, shortfall = leaving_pixels(pred, kept_flow, leaving)
-    print(f"pixels whose point leaves the view: {leaving.sum() / len(spec):.0f} per sample; "
+    print(f"pixels whose point leaves the view: {leaving.sum() / len(pred):.0f} per sample; "
           f"predicted match inside the image {share:.0f} % (EPE {epe:.2f} px); "
           f"shortfall along the true flow {shortfall:+.2f} px")
 
     options = PnPOptions(max_reproj_error=a.threshold)
-    S_true = np.stack(S_true)
+    S_true = h["S_true"]
     init_t, init_r = pose_error(np.tile(np.eye(4), (len(S_true), 1, 1)), S_true)
     for name, keep in (("PnP on the network's flow", None),
                        ("... without the pixels whose point leaves the view", ~leaving),
@@ -152,7 +177,7 @@ def main() -> int:
         flow = pred.copy()
         if keep is not None:
             flow[~keep] = 1e6  # such a match lands outside the image: PnP drops it (SPEC 10)
-        results = solve_pnp_batch(flow, depth * cfg.data.max_depth, np.stack(intrinsics),
+        results = solve_pnp_batch(flow, depth * cfg.data.max_depth, h["intrinsics"],
                                   options=options)
         t, r = pose_error(np.stack([res.pose for res in results]), S_true)
         fails = sum(not res.success for res in results)

@@ -94,7 +94,7 @@ def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overl
     from evloc_jax.pose import report
     from evloc_jax.pose.evaluate import evaluate, model_predictor
 
-    predict = model_predictor(model, variables, cfg.eval.iters)
+    predict = model_predictor(model, variables, cfg.eval.iters, cfg.eval.confident_share)
     results = {}
     for seq in sequences:
         data = dataclasses.replace(cfg.data, test_sequence=seq,

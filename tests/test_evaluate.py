@@ -469,3 +469,28 @@ def test_memoised_predicts_once_per_input_and_tells_inputs_apart():
     assert len(calls) == 5  # the first input once; each new one once cached and once directly
     cached(other_depth)
     assert len(calls) == 5  # remembered
+
+
+def test_pnp_uses_only_the_kept_pixels(tiny_set):
+    """A ``Prediction`` whose flow is the oracle's on the kept pixels and a rigid 6 px shift
+    elsewhere: PnP on the kept pixels recovers the pose; the same flow without ``keep`` does not.
+    The flow metrics still cover every supervised pixel (the shift shows in the EPE)."""
+    from evloc_jax.pose.evaluate import Prediction, evaluate
+
+    cfg = tiny_set["cfg"]
+    oracle = dense_oracle(cfg.data.max_depth)
+
+    def corrupted(batch):
+        flow = oracle(batch)
+        rows = np.arange(flow.shape[1])[None, :, None]
+        keep = (batch["depth"][..., 0] > 0) & (rows % 2 == 0)
+        flow = np.where(keep[..., None], flow, flow + np.float32([6.0, 0.0]))
+        return flow, keep
+
+    kept = evaluate(cfg, lambda b: Prediction(*corrupted(b)), overlays=0, progress=False)
+    every = evaluate(cfg, lambda b: corrupted(b)[0], overlays=0, progress=False)
+    assert kept.records["success"].all()
+    assert kept.records["ref_t_cm"].max() < 1.0 and kept.records["ref_r_deg"].max() < 0.3
+    assert every.summary["refined"]["r_median_deg"] > 5 * kept.summary["refined"]["r_median_deg"]
+    np.testing.assert_allclose(kept.records["epe"], every.records["epe"])
+    assert kept.records["epe"].min() > 1.0

@@ -12,7 +12,8 @@ crop, or ``eval.crop`` when set) read in order through ``data.pipeline.Loader`` 
 ``data.batch_size``; the last batch is padded to the same shape so the network compiles once.
 ``predict(batch) -> (B, H, W, 2)`` is any flow predictor: ``model_predictor`` wraps a network
 (jitted, the last of ``iters`` iterations; ``memoised`` reuses its flows across evaluations); a
-test passes an oracle that returns the target flow.
+test passes an oracle that returns the target flow. A predictor may instead return a
+``Prediction`` (flow, keep): PnP then uses only the kept depth pixels (``eval.confident_share``).
 
 Per sample: PnP (``pnp.solve_pnp_batch`` on the depth input times ``max_depth``), the error of the
 initial pose (identity estimate) and of the refined one (``errors.pose_error``, "exact" or
@@ -32,7 +33,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -68,14 +69,42 @@ class _Subset:
         return self.source.get(index, rng)
 
 
-def model_predictor(model, variables, iters: int) -> Callable[[dict], np.ndarray]:
+class Prediction(NamedTuple):
+    """What a predictor may return instead of a bare flow: flow (B, H, W, 2) px and keep
+    (B, H, W) bool, the depth pixels PnP may use (the others are left out of PnP; the flow
+    metrics still cover every supervised pixel)."""
+
+    flow: np.ndarray
+    keep: np.ndarray
+
+
+def split_prediction(out) -> tuple[np.ndarray, np.ndarray | None]:
+    """(flow float32, keep or None) from a predictor's output (an array or a ``Prediction``)."""
+    if isinstance(out, Prediction):
+        return np.asarray(out.flow, np.float32), np.asarray(out.keep, bool)
+    return np.asarray(out, np.float32), None
+
+
+def model_predictor(model, variables, iters: int,
+                    confident_share: float = 1.0) -> Callable[[dict], np.ndarray]:
     """``predict(batch) -> (B, H, W, 2)`` float32 flow of the last of ``iters`` RAFT iterations,
     from ``batch["depth"]`` (B, H, W, 1) and ``batch["events"]`` (B, H, W, C); jitted once per
-    shape (``localize.predict_flow``)."""
-    from evloc_jax.pose.localize import predict_flow
+    shape (``localize.predict_flow``). With ``confident_share`` < 1 (``eval.confident_share``,
+    a model with the confidence head) it returns a ``Prediction`` whose ``keep`` is that share of
+    each sample's depth pixels, the most confident (``models.confidence.top_share``)."""
+    from evloc_jax.models.confidence import top_share
+    from evloc_jax.pose.localize import predict_flow, predict_flow_confidence
+
+    if not 0.0 < confident_share <= 1.0:
+        raise ValueError(f"confident_share must be in (0, 1], got {confident_share}")
 
     def predict(batch):
-        return predict_flow(model, variables, batch["depth"], batch["events"], iters=int(iters))
+        if confident_share == 1.0:
+            return predict_flow(model, variables, batch["depth"], batch["events"], iters=int(iters))
+        flow, confidence = predict_flow_confidence(model, variables, batch["depth"],
+                                                   batch["events"], iters=int(iters))
+        keep = top_share(confidence, np.asarray(batch["depth"])[..., 0] > 0, confident_share)
+        return Prediction(flow, keep)
 
     return predict
 
@@ -172,7 +201,7 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
         for batch in loader.epoch_batches():
             take = np.asarray(batch["batch_valid"], bool)
             ok = take & np.asarray(batch["view_ok"], bool)
-            flow = np.asarray(predict(batch), np.float32)
+            flow, keep = split_prediction(predict(batch))
             if flow.shape != batch["flow"].shape:
                 raise ValueError(f"predict returned flow {flow.shape}, expected {batch['flow'].shape}")
             epe, f1, pixels = (np.asarray(a, np.float64) for a in
@@ -183,7 +212,7 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
             matches = np.zeros(len(take), np.int64)
             inliers = np.zeros(len(take), np.int64)
             if ok.any():
-                depth_m = batch["depth"][ok, ..., 0].astype(np.float64) * max_depth
+                depth_m = pnp_depth(batch, keep, ok, max_depth)
                 res = stack_results(solve_pnp_batch(flow[ok], depth_m, batch["intrinsics"][ok],
                                                     options=pnp_options))
                 poses[ok], success[ok] = res["poses"], res["success"]
@@ -247,6 +276,15 @@ class _ResidualSource:
         return self.source.get_with_perturbation(self.keys[index], self.S[index])
 
 
+def pnp_depth(batch: dict, keep, ok, max_depth: float) -> np.ndarray:
+    """PnP's depth maps (n_ok, H, W) metres for the samples ``ok``: the depth input times
+    ``max_depth``, zero (no correspondence) where ``keep`` (B, H, W) is False, when given."""
+    depth = batch["depth"][..., 0].astype(np.float64) * max_depth
+    if keep is not None:
+        depth = np.where(keep, depth, 0.0)
+    return depth[ok]
+
+
 def _more_passes(cfg, predict, source, estimates: dict, n_more: int, pnp_options, batch_size: int):
     """``eval.passes`` > 1: for every sample whose estimate so far succeeded, project the map at
     the estimate (the depth input of the residual perturbation), predict the flow again against
@@ -272,8 +310,8 @@ def _more_passes(cfg, predict, source, estimates: dict, n_more: int, pnp_options
                     active.discard(int(ids[j]))
                 if not ok.any():
                     continue
-                flow = np.asarray(predict(batch), np.float32)
-                depth_m = batch["depth"][ok, ..., 0].astype(np.float64) * max_depth
+                flow, keep = split_prediction(predict(batch))
+                depth_m = pnp_depth(batch, keep, ok, max_depth)
                 res = stack_results(solve_pnp_batch(flow[ok], depth_m, batch["intrinsics"][ok],
                                                     options=pnp_options))
                 for j, pose, good in zip(np.flatnonzero(ok), res["poses"], res["success"]):

@@ -38,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--iters must be >= 1, got {iters}")
     model, variables = load_model(args.ckpt, cfg)
     out = cfg.eval.out_dir if args.out is None else args.out
-    result = evaluate(cfg, model_predictor(model, variables, iters), metric=args.metric,
+    predict = model_predictor(model, variables, iters, cfg.eval.confident_share)
+    result = evaluate(cfg, predict, metric=args.metric,
                       limit=args.limit, out_dir=out, overlays=args.overlays,
                       progress=not args.no_progress,
                       title=f"{cfg.data.test_sequence} ({cfg.data.test_camera}), {args.ckpt}, "

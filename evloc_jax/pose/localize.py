@@ -49,6 +49,26 @@ def predict_flow(model, variables, depth_input, event_frame, *, iters: int = 24)
     return flow
 
 
+@functools.partial(jax.jit, static_argnames=("model", "iters"))
+def _flow_confidence_jit(model, variables, depth, events, iters):
+    out = model.apply(variables, depth, events, iters=iters, train=False)
+    return out.flow_up[-1], out.confidence
+
+
+def predict_flow_confidence(model, variables, depth_input, event_frame, *,
+                            iters: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """``predict_flow`` and the confidence head's logits: ((B, H, W, 2) px, (B, H, W)).
+
+    The model must have the head (``RAFTConfig.confidence``); jitted once per (model, iters,
+    shapes)."""
+    if not getattr(getattr(model, "config", None), "confidence", False):
+        raise ValueError("the model has no confidence head: load weights trained with "
+                         "model.confidence = true, or keep eval.confident_share = 1")
+    flow, confidence = _flow_confidence_jit(model, variables, jnp.asarray(depth_input, jnp.float32),
+                                            jnp.asarray(event_frame, jnp.float32), iters)
+    return np.asarray(flow), np.asarray(confidence)
+
+
 def _check_inputs(event_frame: np.ndarray, depth_input: np.ndarray) -> np.ndarray:
     if event_frame.ndim != 3:
         raise ValueError(f"event_frame must be (H, W, C), got shape {event_frame.shape}")

@@ -63,3 +63,41 @@ def sequence_loss(flow_preds, target, mask, gamma: float = 0.8):
     metrics = flow_metrics(flow_preds[-1], target[-1], mask[-1])
     metrics["loss"] = loss
     return loss, metrics
+
+
+def confidence_loss(logits, flow, target, mask, valid, accurate_px: float, quantile: float = 0.0):
+    """Binary cross-entropy of the confidence head (``models/confidence.py``).
+
+    logits: (B, H, W); flow: (B, H, W, 2) px, the last prediction (detached here); target, mask:
+    the flow target and where it is defined; valid: (B, H, W) bool, the depth pixels (PnP's
+    candidates). The label is "supervised and end-point error < accurate_px"; a depth pixel
+    without a target (occluded, or out of the true view) is labelled not accurate. With
+    ``quantile`` q in (0, 1) the threshold is instead each sample's q-quantile of the error over
+    its supervised depth pixels: the label then ranks pixels within a sample, which is what the
+    selection of PnP's pixels needs, and ignores how far off the sample is as a whole.
+    Returns (mean loss over the valid pixels, metrics: ``confidence_loss``, ``accurate`` (the
+    share of valid pixels labelled accurate) and ``confidence_gap`` (mean sigmoid on
+    accurate minus on other valid pixels)).
+    """
+    import jax
+    import optax
+
+    target = jnp.where(mask[..., None], target, 0.0)
+    epe = jnp.sqrt(jnp.sum((jax.lax.stop_gradient(flow) - target) ** 2, axis=-1))
+    if quantile > 0.0:
+        ranked = jnp.where(mask & valid, epe, jnp.nan)
+        cut = jnp.nanquantile(ranked.reshape(len(ranked), -1), quantile, axis=1)
+        label = mask & (epe < cut[:, None, None])
+    else:
+        label = mask & (epe < accurate_px)
+    weight = valid.astype(jnp.float32)
+    count = jnp.maximum(jnp.sum(weight), 1.0)
+    bce = optax.sigmoid_binary_cross_entropy(logits, label.astype(jnp.float32))
+    loss = jnp.sum(bce * weight) / count
+    prob = jax.nn.sigmoid(logits)
+    pos = (label & valid).astype(jnp.float32)
+    neg = (~label & valid).astype(jnp.float32)
+    gap = (jnp.sum(prob * pos) / jnp.maximum(jnp.sum(pos), 1.0)
+           - jnp.sum(prob * neg) / jnp.maximum(jnp.sum(neg), 1.0))
+    return loss, {"confidence_loss": loss, "accurate": jnp.sum(pos) / count,
+                  "confidence_gap": gap}
