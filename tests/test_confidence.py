@@ -185,3 +185,25 @@ def test_config_refuses_a_share_without_the_head():
         config_from_dict({"model": {"confidence": True}, "eval": {"confident_share": 1.5}}, "<t>")
     with pytest.raises(ValueError, match="freeze_flow"):
         config_from_dict({"train": {"freeze_flow": True}}, "<t>")
+
+
+def test_localize_uses_only_the_confident_share():
+    """localize(confident_share=s): PnP gets at most the s most confident depth pixels (matches
+    are counted after the z-buffer, so at most that many); a model without the head refuses."""
+    from evloc_jax.pose.localize import localize
+
+    model = EventDepthRAFT(SMALL)
+    v = init_variables(model, jax.random.PRNGKey(9))
+    rng = np.random.default_rng(6)
+    depth = rng.uniform(0.2, 0.5, (32, 32)).astype(np.float32)
+    depth[:, :5] = 0.0
+    events = rng.uniform(size=(32, 32, 2)).astype(np.float32)
+    intr = np.float32([30.0, 30.0, 15.5, 15.5])
+    _, every = localize(events, depth, intr, model, v, iters=2)
+    _, some = localize(events, depth, intr, model, v, iters=2, confident_share=0.25)
+    assert some["num_matches"] <= int(np.ceil(0.25 * (depth > 0).sum()))
+    assert every["num_matches"] > some["num_matches"] > 0
+    plain = dataclasses.replace(SMALL, confidence=False)
+    v_plain = init_variables(EventDepthRAFT(plain), jax.random.PRNGKey(9))
+    with pytest.raises(ValueError, match="no confidence head"):
+        localize(events, depth, intr, EventDepthRAFT(plain), v_plain, iters=2, confident_share=0.5)

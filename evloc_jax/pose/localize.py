@@ -87,7 +87,8 @@ def _check_inputs(event_frame: np.ndarray, depth_input: np.ndarray) -> np.ndarra
 
 
 def localize(event_frame, depth_input, intrinsics, model, variables, *, iters: int = 24,
-             max_depth: float = 10.0, pnp_options: PnPOptions = PnPOptions()) -> tuple[np.ndarray, dict]:
+             max_depth: float = 10.0, pnp_options: PnPOptions = PnPOptions(),
+             confident_share: float = 1.0) -> tuple[np.ndarray, dict]:
     """Pose of one event window relative to its initial pose.
 
     Args:
@@ -97,6 +98,8 @@ def localize(event_frame, depth_input, intrinsics, model, variables, *, iters: i
         model, variables: EventDepthRAFT (or any module with its ``apply`` contract) and its variables.
         iters: RAFT iterations (24 at test, SPEC 8); max_depth: metres the depth input was divided by.
         pnp_options: PoseLib options (SPEC 10 defaults).
+        confident_share: 1 = PnP on every depth pixel (SPEC 10); < 1 (a model with the confidence
+            head, ``eval.confident_share``): on that share of them, the most confident.
     Returns:
         pose: (4, 4) float64 estimate of S (initial camera -> true camera); the identity on failure.
         info: dict with ``success`` (bool; False = outlier), ``num_matches``, ``num_inliers`` (int)
@@ -106,8 +109,16 @@ def localize(event_frame, depth_input, intrinsics, model, variables, *, iters: i
         raise ValueError(f"max_depth must be > 0 metres, got {max_depth}")
     event_frame = np.asarray(event_frame, np.float32)
     depth_input = _check_inputs(event_frame, np.asarray(depth_input, np.float32))
-    flow = predict_flow(model, variables, depth_input[None, ..., None], event_frame[None], iters=iters)[0]
     depth_m = depth_input.astype(np.float64) * max_depth
+    if confident_share == 1.0:
+        flow = predict_flow(model, variables, depth_input[None, ..., None], event_frame[None], iters=iters)[0]
+    else:
+        from evloc_jax.models.confidence import top_share
+
+        flow, confidence = predict_flow_confidence(model, variables, depth_input[None, ..., None],
+                                                   event_frame[None], iters=iters)
+        flow = flow[0]
+        depth_m = np.where(top_share(confidence, depth_input[None] > 0, confident_share)[0], depth_m, 0.0)
     result = solve_pnp(flow, depth_m, intrinsics, options=pnp_options)
     info = {
         "success": bool(result.success),

@@ -137,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
     from evloc_jax.data import augment
     from evloc_jax.data.samples import assemble
     from evloc_jax.pose.localize import localize
+    from evloc_jax.pose.pnp import PnPOptions
     from evloc_jax.pose.report import write_json
     from evloc_jax.pose.weights import load_model, resolve_config
 
@@ -168,7 +169,9 @@ def run(args: argparse.Namespace) -> int:
     model, variables = load_model(args.ckpt, cfg)
     iters = cfg.eval.iters if args.iters is None else int(args.iters)
     S, info = localize(sample["events"], sample["depth"], sample["intrinsics"], model, variables,
-                       iters=iters, max_depth=cfg.data.max_depth)
+                       iters=iters, max_depth=cfg.data.max_depth,
+                       pnp_options=PnPOptions(max_reproj_error=float(cfg.eval.max_reproj_error)),
+                       confident_share=cfg.eval.confident_share)
     S_inv = np.linalg.inv(S)
     result = {
         "S_init_to_refined": S.tolist(),
