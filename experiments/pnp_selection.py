@@ -40,24 +40,20 @@ def best_pixels(error, valid, share: float, block: int = 1):
     """
     import numpy as np
 
+    from evloc_jax.models.confidence import top_share
+
     error = np.where(np.isfinite(error), np.asarray(error, np.float64), np.nan)
     valid = np.asarray(valid, bool) & np.isfinite(error)
     n, height, width = error.shape
     if height % block or width % block:
         raise ValueError(f"the image {height} x {width} is not a multiple of the block {block}")
-    keep = np.zeros_like(valid)
-    for i in range(n):  # a loop over samples
-        e = np.where(valid[i], error[i], np.nan)
-        if block > 1:
-            blocks = e.reshape(height // block, block, width // block, block)
-            count = np.sum(np.isfinite(blocks), axis=(1, 3))
-            mean = np.nansum(blocks, axis=(1, 3)) / np.maximum(count, 1)
-            mean = np.where(count > 0, mean, np.nan)
-            e = np.where(valid[i], np.repeat(np.repeat(mean, block, 0), block, 1), np.nan)
-        if valid[i].any():
-            cut = np.nanquantile(e[valid[i]], share, method="lower")
-            keep[i] = valid[i] & (e <= cut)
-    return keep
+    error = np.where(valid, error, np.nan)
+    if block > 1:  # every pixel gets its block's mean error over the block's valid pixels
+        blocks = error.reshape(n, height // block, block, width // block, block)
+        count = np.sum(np.isfinite(blocks), axis=(2, 4))
+        mean = np.nansum(blocks, axis=(2, 4)) / np.maximum(count, 1)
+        error = np.where(valid, np.repeat(np.repeat(mean, block, 1), block, 2), np.nan)
+    return top_share(-error, valid, share)  # the smallest errors are the most trusted
 
 
 def within_sample_auc(score, error, valid, quantile: float = 0.25) -> float:

@@ -69,7 +69,12 @@ def main() -> int:
         def predictor(share, raw=plain):
             if a.shares == [1.0]:
                 return raw
-            return lambda b: Prediction(raw(b)[0], top_share(raw(b)[1], b["depth"][..., 0] > 0, share))
+
+            def predict(b):
+                flow, confidence = raw(b)
+                return Prediction(flow, top_share(confidence, b["depth"][..., 0] > 0, share))
+
+            return predict
 
         settings = [(n, x, t) for n in a.passes for x in a.shares for t in a.thresholds]
         for passes, share, thr in settings:

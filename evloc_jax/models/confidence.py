@@ -33,7 +33,8 @@ class ConfidenceHead(nn.Module):
 def top_share(confidence, valid, share: float):
     """Per sample, the ``share`` of the ``valid`` pixels with the highest confidence.
 
-    confidence: (B, H, W) logits; valid: (B, H, W) bool (the depth pixels); share in (0, 1].
+    confidence: (B, H, W) logits (or any score, higher = trusted); valid: (B, H, W) bool (the
+    depth pixels); share in (0, 1].
     Returns (B, H, W) bool, a subset of ``valid`` (all of it when share = 1); ties at the cut are
     kept, so a sample may keep a few more pixels than the share.
     """
@@ -41,7 +42,7 @@ def top_share(confidence, valid, share: float):
 
     if not 0.0 < share <= 1.0:
         raise ValueError(f"eval.confident_share must be in (0, 1], got {share}")
-    confidence, valid = np.asarray(confidence, np.float32), np.asarray(valid, bool)
+    confidence, valid = np.asarray(confidence), np.asarray(valid, bool)
     if confidence.shape != valid.shape:
         raise ValueError(f"confidence {confidence.shape} and valid {valid.shape} differ in shape")
     keep = valid.copy()

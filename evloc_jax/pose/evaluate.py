@@ -89,22 +89,18 @@ def model_predictor(model, variables, iters: int,
                     confident_share: float = 1.0) -> Callable[[dict], np.ndarray]:
     """``predict(batch) -> (B, H, W, 2)`` float32 flow of the last of ``iters`` RAFT iterations,
     from ``batch["depth"]`` (B, H, W, 1) and ``batch["events"]`` (B, H, W, C); jitted once per
-    shape (``localize.predict_flow``). With ``confident_share`` < 1 (``eval.confident_share``,
+    shape (``localize.predict_flow_keep``). With ``confident_share`` < 1 (``eval.confident_share``,
     a model with the confidence head) it returns a ``Prediction`` whose ``keep`` is that share of
     each sample's depth pixels, the most confident (``models.confidence.top_share``)."""
-    from evloc_jax.models.confidence import top_share
-    from evloc_jax.pose.localize import predict_flow, predict_flow_confidence
+    from evloc_jax.pose.localize import predict_flow_keep
 
     if not 0.0 < confident_share <= 1.0:
         raise ValueError(f"confident_share must be in (0, 1], got {confident_share}")
 
     def predict(batch):
-        if confident_share == 1.0:
-            return predict_flow(model, variables, batch["depth"], batch["events"], iters=int(iters))
-        flow, confidence = predict_flow_confidence(model, variables, batch["depth"],
-                                                   batch["events"], iters=int(iters))
-        keep = top_share(confidence, np.asarray(batch["depth"])[..., 0] > 0, confident_share)
-        return Prediction(flow, keep)
+        flow, keep = predict_flow_keep(model, variables, batch["depth"], batch["events"],
+                                       iters=int(iters), confident_share=confident_share)
+        return flow if keep is None else Prediction(flow, keep)
 
     return predict
 

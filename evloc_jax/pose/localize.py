@@ -69,6 +69,19 @@ def predict_flow_confidence(model, variables, depth_input, event_frame, *,
     return np.asarray(flow), np.asarray(confidence)
 
 
+def predict_flow_keep(model, variables, depth_input, event_frame, *, iters: int = 24,
+                      confident_share: float = 1.0) -> tuple[np.ndarray, np.ndarray | None]:
+    """The flow (B, H, W, 2) px and the depth pixels PnP may use: None (all of them, SPEC 10)
+    when ``confident_share`` is 1, else (B, H, W) bool, that share of each sample's depth pixels
+    that the confidence head trusts most (``models.confidence.top_share``)."""
+    if confident_share == 1.0:
+        return predict_flow(model, variables, depth_input, event_frame, iters=iters), None
+    from evloc_jax.models.confidence import top_share
+
+    flow, confidence = predict_flow_confidence(model, variables, depth_input, event_frame, iters=iters)
+    return flow, top_share(confidence, np.asarray(depth_input)[..., 0] > 0, confident_share)
+
+
 def _check_inputs(event_frame: np.ndarray, depth_input: np.ndarray) -> np.ndarray:
     if event_frame.ndim != 3:
         raise ValueError(f"event_frame must be (H, W, C), got shape {event_frame.shape}")
@@ -109,16 +122,12 @@ def localize(event_frame, depth_input, intrinsics, model, variables, *, iters: i
         raise ValueError(f"max_depth must be > 0 metres, got {max_depth}")
     event_frame = np.asarray(event_frame, np.float32)
     depth_input = _check_inputs(event_frame, np.asarray(depth_input, np.float32))
+    flow, keep = predict_flow_keep(model, variables, depth_input[None, ..., None], event_frame[None],
+                                   iters=iters, confident_share=confident_share)
+    flow = flow[0]
     depth_m = depth_input.astype(np.float64) * max_depth
-    if confident_share == 1.0:
-        flow = predict_flow(model, variables, depth_input[None, ..., None], event_frame[None], iters=iters)[0]
-    else:
-        from evloc_jax.models.confidence import top_share
-
-        flow, confidence = predict_flow_confidence(model, variables, depth_input[None, ..., None],
-                                                   event_frame[None], iters=iters)
-        flow = flow[0]
-        depth_m = np.where(top_share(confidence, depth_input[None] > 0, confident_share)[0], depth_m, 0.0)
+    if keep is not None:
+        depth_m = np.where(keep[0], depth_m, 0.0)
     result = solve_pnp(flow, depth_m, intrinsics, options=pnp_options)
     info = {
         "success": bool(result.success),
