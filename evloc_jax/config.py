@@ -140,6 +140,16 @@ class EvalConfig:
     # (without the OAM, whose FC fixes the size), so it can be tested on more of the image than it
     # was trained on: a wider view separates rotation from translation better (docs/results.md)
     crop: tuple[int, ...] = ()
+    # false = SPEC 10 (the PnP estimate is the result). true (an extension, not in the paper): the
+    # estimate is then refined by aligning the map's edges (points of surface variation above
+    # edge_variation, voxel edge_cell m) with the event pixels, Gauss-Newton on a Tukey cost whose
+    # cut-off shrinks over the stages edge_align_px (px), edge_align_steps steps each
+    # (pose/edge_alignment.py, docs/evaluation.md)
+    edge_align: bool = False
+    edge_align_px: tuple[float, ...] = (8.0, 6.0, 4.0, 3.0)
+    edge_align_steps: int = 5
+    edge_variation: float = 0.04
+    edge_cell: float = 0.06  # ~1.5-2 x the map's point spacing (3.5 cm in the synthetic maps)
     out_dir: str = "results"
 
 
@@ -264,6 +274,15 @@ def _validate(cfg: Config, source: str) -> None:
                          "true (the OAM's targets change per iteration); set one of them off")
     if not 0.0 < cfg.train.warmup < 1.0:
         raise ValueError(f"{source}: train.warmup = {cfg.train.warmup} must lie in (0, 1)")
+    if not cfg.eval.edge_align_px or any(p <= 0 for p in cfg.eval.edge_align_px):
+        raise ValueError(f"{source}: eval.edge_align_px = {list(cfg.eval.edge_align_px)} must be a "
+                         "non-empty list of cut-offs > 0 pixels, coarse to fine (e.g. [8, 6, 4, 3])")
+    if cfg.eval.edge_align_steps < 1 or cfg.eval.edge_cell <= 0.0:
+        raise ValueError(f"{source}: eval.edge_align_steps must be >= 1 and eval.edge_cell > 0 m, "
+                         f"got {cfg.eval.edge_align_steps} and {cfg.eval.edge_cell}")
+    if not 0.0 < cfg.eval.edge_variation < 1.0 / 3.0:
+        raise ValueError(f"{source}: eval.edge_variation = {cfg.eval.edge_variation} must lie in "
+                         "(0, 1/3) (a surface variation; 0.04 picks creases in a 1 cm-noise map)")
     if not 0.0 < cfg.eval.confident_share <= 1.0:
         raise ValueError(f"{source}: eval.confident_share = {cfg.eval.confident_share} must lie in "
                          "(0, 1] (1 = every depth pixel goes to PnP, SPEC 10)")

@@ -105,7 +105,7 @@ def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overl
                                 limit=limit)
     records = {k: np.concatenate([r.records[k] for r in results.values()])
                for k in next(iter(results.values())).records}
-    summary = report.summarize(records, metric=cfg.eval.metric)
+    summary = report.summarize(records, metric=cfg.eval.metric, edge_align=cfg.eval.edge_align)
     return results, records, summary
 
 
@@ -119,6 +119,11 @@ def proof_lines(summary: dict) -> tuple[list[str], bool]:
              f"outliers {summary['outliers']} of {summary['evaluated']} = {100 * out_frac:.1f} % "
              f"(need < 5 %)",
              f"proof: {'PASS' if ok else 'FAIL'}"]
+    if "pnp" in summary:  # eval.edge_align: also the PnP estimate alone (SPEC 10), for comparison
+        pnp = summary["pnp"]
+        lines.insert(1, f"  before the edge alignment (PnP, SPEC 10): translation "
+                        f"{pnp['t_median_cm'] / init['t_median_cm']:.3f}, rotation "
+                        f"{pnp['r_median_deg'] / init['r_median_deg']:.3f}")
     return lines, ok
 
 

@@ -414,6 +414,18 @@ def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
     assert "--intrinsics" in capsys.readouterr().err
     assert main(common + ["--map", str(tmp_path / "map_cam.npy"), "--crop", "96,64"]) == 2
     assert "larger than" in capsys.readouterr().err
+    # eval.edge_align: the PnP estimate is kept beside the aligned one, both rigid
+    toml = Path(tiny_set["toml"]).read_text().replace("[eval]\n", "[eval]\nedge_align = true\n")
+    (tmp_path / "edges.toml").write_text(toml)
+    rc = main(common + ["--map", str(tmp_path / "map_cam.npy"), "--config", str(tmp_path / "edges.toml"),
+                        "--out", str(tmp_path / "e.json")])
+    assert rc == 0, capsys.readouterr().err
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert e["edge_aligned"] and "edge_points" in e and "edge points" in capsys.readouterr().out
+    np.testing.assert_allclose(np.asarray(e["S_init_to_pnp"]), S, atol=1e-4)  # the same PnP as b
+    R = np.asarray(e["S_init_to_refined"])[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+    assert not b["edge_aligned"] and "S_init_to_pnp" not in b
 
 
 def test_eval_crop_tests_on_a_wider_view_than_training(tiny_set):

@@ -170,6 +170,31 @@ def transform_points(T, X):
 
 
 @jax.jit
+def se3_exp(xi):
+    """Exponential map of a twist ``xi (..., 6)`` = (omega rad, nu m) -> ``(..., 4, 4)``:
+    rotation by Rodrigues' formula, translation ``V nu`` with V the left Jacobian of SO(3).
+    Series forms below 1e-4 rad keep it smooth (and differentiable) at zero."""
+    xi = jnp.asarray(xi)
+    w, nu = xi[..., :3], xi[..., 3:]
+    theta2 = jnp.sum(w * w, axis=-1)[..., None, None]
+    small = theta2 < 1e-8
+    t2 = jnp.where(small, 1.0, theta2)
+    theta = jnp.sqrt(t2)
+    a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)  # sin(t) / t
+    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / t2)  # (1 - cos t) / t^2
+    c = jnp.where(small, 1.0 / 6.0 - theta2 / 120.0, (theta - jnp.sin(theta)) / (t2 * theta))
+    zero = jnp.zeros_like(w[..., 0])
+    K = jnp.stack([jnp.stack([zero, -w[..., 2], w[..., 1]], -1),
+                   jnp.stack([w[..., 2], zero, -w[..., 0]], -1),
+                   jnp.stack([-w[..., 1], w[..., 0], zero], -1)], -2)
+    eye = jnp.eye(3, dtype=xi.dtype)
+    KK = K @ K
+    R = eye + a * K + b * KK
+    V = eye + b * K + c * KK
+    return make_transform(R, jnp.einsum("...ij,...j->...i", V, nu))
+
+
+@jax.jit
 def params_to_transform(params):
     """``(..., 6)`` = (tx, ty, tz, rx, ry, rz) -> ``(..., 4, 4)``, ``S = Trans(t) @ R(euler)``."""
     params = jnp.asarray(params)

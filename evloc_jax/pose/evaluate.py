@@ -26,6 +26,12 @@ counted (``empty_views``) and listed in the CSV. Output files are described in `
 at each successful estimate, the flow predicted again against the same event frame and PnP solved
 again, the estimates composed (``_more_passes``). Outliers are the first pass's failures; EPE and
 F1 are the first pass's.
+
+``eval.edge_align`` (an extension, not in SPEC or the paper): after the passes, every successful
+estimate is refined by aligning the map's edges with the event pixels (``edge_alignment``,
+``_edge_align``). The ``ref_*`` columns are then the aligned errors, ``pnp_*`` the errors before
+the alignment (equal to ``ref_*`` without it), ``edge_points`` the edge points in its last step;
+the table gets a row for the PnP estimate.
 """
 
 from __future__ import annotations
@@ -42,7 +48,8 @@ from evloc_jax.pose.pnp import PnPOptions, solve_pnp_batch, stack_results
 
 # per-sample record fields, in CSV column order (see report.write_csv)
 FIELDS = ("id", "sequence", "pose_index", "view_ok", "events_empty", "init_t_cm", "init_r_deg",
-          "ref_t_cm", "ref_r_deg", "success", "matches", "inliers", "epe", "f1", "flow_pixels")
+          "ref_t_cm", "ref_r_deg", "success", "matches", "inliers", "epe", "f1", "flow_pixels",
+          "pnp_t_cm", "pnp_r_deg", "edge_points")
 
 
 @dataclasses.dataclass
@@ -223,7 +230,7 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
                 values = (k, sid.sequence, int(batch["pose_index"][j]), bool(ok[j]),
                           bool(batch["events_empty"][j]), init_t[j], init_r[j], ref_t[j], ref_r[j],
                           bool(success[j]), int(matches[j]), int(inliers[j]), epe[j], f1[j],
-                          int(pixels[j]))
+                          int(pixels[j]), ref_t[j], ref_r[j], 0)
                 for name, v in zip(FIELDS, values):
                     rows[name].append(v)
                 estimates[k] = (S_true[j], poses[j], bool(success[j]))
@@ -240,17 +247,20 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
         raise ValueError(f"eval.passes = {passes} must be >= 1")
     if passes > 1 and len(records["id"]):
         _more_passes(cfg, predict, source, estimates, passes - 1, pnp_options, batch_size)
-        S_est = np.stack([estimates[int(k)][1] for k in records["id"]])
-        S_true = np.stack([estimates[int(k)][0] for k in records["id"]])
-        t, r = _pose_errors(S_est, S_true, metric)
-        good = records["success"].astype(bool)
-        records["ref_t_cm"] = np.where(good, t, records["init_t_cm"])
-        records["ref_r_deg"] = np.where(good, r, records["init_r_deg"])
+    edge_align = bool(cfg.eval.edge_align)
+    if passes > 1 or edge_align:
+        if passes > 1:
+            _update_refined(records, estimates, metric, "ref")
+        records["pnp_t_cm"], records["pnp_r_deg"] = records["ref_t_cm"], records["ref_r_deg"]
+        if edge_align and len(records["id"]):
+            used = _edge_align(cfg, source, estimates, batch_size, progress)
+            records["edge_points"] = np.asarray([used.get(int(k), 0) for k in records["id"]])
+            _update_refined(records, estimates, metric, "ref")
         for k, item in kept.items():
             item["S_est"] = estimates[k][1]
             i = int(np.flatnonzero(records["id"] == k)[0])
             item["errors"] = item["errors"][:2] + (records["ref_t_cm"][i], records["ref_r_deg"][i])
-    summary = report.summarize(records, metric=metric)
+    summary = report.summarize(records, metric=metric, edge_align=edge_align)
     table = report.format_table(summary, title=title)
     files = {}
     if out_dir is not None:
@@ -270,6 +280,58 @@ class _ResidualSource:
 
     def get(self, index, rng):
         return self.source.get_with_perturbation(self.keys[index], self.S[index])
+
+
+def _update_refined(records: dict, estimates: dict, metric: str, kind: str) -> None:
+    """Set ``records[kind_t_cm / kind_r_deg]`` from ``estimates`` (outliers keep their initial
+    error)."""
+    S_est = np.stack([estimates[int(k)][1] for k in records["id"]])
+    S_true = np.stack([estimates[int(k)][0] for k in records["id"]])
+    t, r = _pose_errors(S_est, S_true, metric)
+    good = records["success"].astype(bool)
+    records[f"{kind}_t_cm"] = np.where(good, t, records["init_t_cm"])
+    records[f"{kind}_r_deg"] = np.where(good, r, records["init_r_deg"])
+
+
+def _edge_align(cfg, source, estimates: dict, batch_size: int, progress: bool) -> dict:
+    """``eval.edge_align``: refine every successful estimate with ``edge_alignment.refine_poses``
+    against its event frame, the local map moved into the sample's initial camera frame (the frame
+    its depth input was projected in). Updates ``estimates`` in place; returns {sample id: edge
+    points used in the last step}."""
+    from tqdm import tqdm
+
+    from evloc_jax.data.pipeline import Loader
+    from evloc_jax.pose.edge_alignment import options_from_config, refine_poses
+
+    options = options_from_config(cfg.eval, cfg.data)
+    keys = sorted(k for k, (_, _, ok) in estimates.items() if ok)
+    used: dict = {}
+    if not keys:
+        return used
+    loader = Loader(_ResidualSource(source, keys, [estimates[k][0] for k in keys]),
+                    min(batch_size, len(keys)), seed=0, shuffle=False, drop_remainder=False,
+                    num_workers=int(cfg.data.num_workers))
+    with loader, tqdm(total=len(keys), disable=not progress, desc="edge alignment",
+                      unit="sample") as bar:
+        for batch in loader.epoch_batches():
+            ids = np.asarray(batch["sample_id"], np.int64)
+            real = np.asarray(batch["batch_valid"], bool)
+            rows = np.flatnonzero(real)
+            # padded rows repeat the first sample so that the batch keeps its compiled shape
+            fill = [int(ids[j]) if real[j] else int(ids[rows[0]]) for j in range(len(ids))]
+            maps = []
+            for k in fill:
+                S_inv = np.linalg.inv(estimates[k][0])
+                X = local_map(source, source.ids[k]).astype(np.float64)
+                maps.append((X @ S_inv[:3, :3].T + S_inv[:3, 3]).astype(np.float32))
+            S_est = np.stack([estimates[k][1] for k in fill])
+            S_ref, n_used = refine_poses(S_est, maps, batch["events"], batch["intrinsics"], options)
+            for j in rows:
+                k = int(ids[j])
+                estimates[k] = (estimates[k][0], S_ref[j], True)
+                used[k] = int(n_used[j])
+            bar.update(len(rows))
+    return used
 
 
 def pnp_depth(batch: dict, keep, ok, max_depth: float) -> np.ndarray:

@@ -15,7 +15,9 @@ without height/width). The map's depth image and the event frame are cropped (ce
 
 Output: the estimate S (initial camera -> refined camera, SPEC 5), the refined camera pose
 (``T_world_cam @ inv(S)`` with --pose, else ``inv(S)`` in initial-camera coordinates), PnP
-success and counts; printed and written as JSON to --out.
+success and counts; printed and written as JSON to --out. With ``eval.edge_align`` (the shipped
+demo config has it) a successful PnP estimate is then refined by aligning the map's edges with
+the events (``pose.edge_alignment``); the JSON also holds the PnP estimate, ``S_init_to_pnp``.
 """
 
 from __future__ import annotations
@@ -172,11 +174,21 @@ def run(args: argparse.Namespace) -> int:
                        iters=iters, max_depth=cfg.data.max_depth,
                        pnp_options=PnPOptions(max_reproj_error=float(cfg.eval.max_reproj_error)),
                        confident_share=cfg.eval.confident_share)
+    extra = {}
+    if cfg.eval.edge_align and info["success"]:  # the extension after PnP (pose/edge_alignment.py)
+        from evloc_jax.pose.edge_alignment import options_from_config, refine_poses
+
+        S_pnp = S
+        S_ref, used = refine_poses(S[None], [points], sample["events"][None],
+                                   np.asarray(sample["intrinsics"])[None],
+                                   options_from_config(cfg.eval, cfg.data))
+        S = S_ref[0]
+        extra = {"S_init_to_pnp": S_pnp.tolist(), "edge_points": int(used[0])}
     S_inv = np.linalg.inv(S)
     result = {
         "S_init_to_refined": S.tolist(),
         "success": info["success"], "num_matches": info["num_matches"],
-        "num_inliers": info["num_inliers"],
+        "num_inliers": info["num_inliers"], "edge_aligned": bool(extra), **extra,
         "correction_translation_cm": float(np.linalg.norm(S_inv[:3, 3]) * 100.0),
         "correction_rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(S[:3, :3]) - 1) / 2, -1, 1)))),
         "crop": list(crop), "crop_intrinsics": np.asarray(sample["intrinsics"], float).tolist(),
@@ -189,7 +201,9 @@ def run(args: argparse.Namespace) -> int:
         result["T_init_cam_refined"] = S_inv.tolist()
     write_json(args.out, result)
     print(f"PnP {'succeeded' if info['success'] else 'FAILED (initial pose kept)'}: "
-          f"{info['num_matches']} matches, {info['num_inliers']} inliers")
+          f"{info['num_matches']} matches, {info['num_inliers']} inliers"
+          + (f"; then aligned the map's edges with the events ({extra['edge_points']} edge points)"
+             if extra else ""))
     print(f"correction: {result['correction_translation_cm']:.2f} cm, "
           f"{result['correction_rotation_deg']:.3f} deg")
     key = "T_world_cam_refined" if T_world_init is not None else "T_init_cam_refined"

@@ -26,8 +26,9 @@ def _stats(t_cm: np.ndarray, r_deg: np.ndarray) -> dict:
             "r_mean_deg": float(np.mean(r_deg)), "r_median_deg": float(np.median(r_deg))}
 
 
-def summarize(records: dict, *, metric: str) -> dict:
-    """JSON-able summary of per-sample ``records`` (see ``evaluate.FIELDS``)."""
+def summarize(records: dict, *, metric: str, edge_align: bool = False) -> dict:
+    """JSON-able summary of per-sample ``records`` (see ``evaluate.FIELDS``); with
+    ``edge_align`` (``eval.edge_align``) also "pnp": the refined figures before the alignment."""
     ok = np.asarray(records["view_ok"], bool)
     success = np.asarray(records["success"], bool) & ok
     pixels = np.asarray(records["flow_pixels"], np.float64) * ok
@@ -41,7 +42,7 @@ def summarize(records: dict, *, metric: str) -> dict:
     def sel(mask, kind):
         return _stats(np.asarray(records[f"{kind}_t_cm"])[mask], np.asarray(records[f"{kind}_r_deg"])[mask])
 
-    return {
+    out = {
         "metric": metric,
         "samples": int(len(ok)),
         "evaluated": int(ok.sum()),
@@ -58,6 +59,10 @@ def summarize(records: dict, *, metric: str) -> dict:
         "median_inliers": float(np.median(np.asarray(records["inliers"])[ok])) if ok.any() else None,
         "note": "outliers keep their initial pose in 'refined'; empty views are not in the statistics",
     }
+    if edge_align:
+        out["pnp"] = sel(ok, "pnp")
+        out["note"] += "; 'refined' is after the edge alignment, 'pnp' before it"
+    return out
 
 
 def _fmt(v, width: int = 8, digits: int = 2) -> str:
@@ -68,8 +73,11 @@ def _fmt(v, width: int = 8, digits: int = 2) -> str:
 def format_table(summary: dict, title: str = "") -> str:
     """The SPEC 11 table: mean / median translation (cm) and rotation (deg), initial and refined,
     outliers, EPE, F1; plus the refined figures over the PnP successes only."""
-    rows = [("initial", summary["initial"]), ("refined", summary["refined"]),
-            ("refined, successes only", summary["successes_only"]["refined"])]
+    rows = [("initial", summary["initial"])]
+    if "pnp" in summary:
+        rows.append(("PnP (SPEC 10)", summary["pnp"]))
+    rows += [("refined" + (", edge-aligned" if "pnp" in summary else ""), summary["refined"]),
+             ("refined, successes only", summary["successes_only"]["refined"])]
     lines = [title] if title else []
     lines += [f"{'':24}{'transl. [cm]':>18}{'rot. [deg]':>18}",
               f"{'':24}{'mean':>9}{'median':>9}{'mean':>9}{'median':>9}"]
