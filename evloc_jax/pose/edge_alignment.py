@@ -1,7 +1,7 @@
 """Edge alignment: refine a pose by moving the map's edges onto the events (an extension).
 
-    options = EdgeAlignment(px=(8, 6, 4, 3), steps=5)
-    S_refined, used = align_edges(S_est, points_init, valid, edges, event_mask, intr, options)
+    options = EdgeAlignment()            # or options_from_config(cfg.eval, cfg.data)
+    S_refined, used = refine_poses(S_est, maps_init, event_frames, intrinsics, options)
 
 Not in SPEC or the paper: a classical refinement after PnP (docs/evaluation.md). Events fire
 where the image brightness changes, which in a scene of plain faces is where faces meet or
@@ -13,9 +13,9 @@ from each projected point to the nearest event pixel:
     cost(S) = sum_i tukey(D(pi(S X_i)); tau),   D = distance transform of the event pixels (px)
 
 with Levenberg-Marquardt steps (reweighted Gauss-Newton, a step kept only when it lowers the
-cost) on a left twist, ``S <- exp(xi) S``. The Tukey biweight drops points
-farther than ``tau`` px from any event (edges that fire none, or that are still far off); ``tau``
-shrinks stage by stage (``px``), and at the start of each stage the visible edge points are
+cost) on a left twist, ``S <- exp(xi) S``. The Tukey biweight drops points farther than ``tau``
+px from any event (edges that fire none, or that are still far off); ``tau`` shrinks stage by
+stage (``px``), and at the start of each stage the visible edge points are
 chosen again from the occlusion-filtered depth map at the current estimate (SPEC 4: the z-buffer
 winners that survive the filter). It only polishes: from the initial pose (±5°, ±0.5 m) it has
 no basin to fall into; from the network's PnP estimate it has (docs/results.md).
@@ -41,16 +41,18 @@ from evloc_jax.geometry.surface import surface_variation
 
 @dataclasses.dataclass(frozen=True)
 class EdgeAlignment:
-    """px: the Tukey cut-off of each stage, px (decreasing: coarse to fine); steps: Gauss-Newton
-    steps per stage; variation: surface variation above which a map point is an edge
-    (``geometry.surface``); cell: its voxel edge, m; damping: the initial Levenberg-Marquardt
-    damping of each stage, as a share of the mean diagonal of the normal matrix; min_points: a step moves only with at least
-    this many edge points inside the cut-off; kernel / threshold: SPEC 4's occlusion filter."""
+    """px: the Tukey cut-off of each stage, px (decreasing: coarse to fine); steps:
+    Levenberg-Marquardt steps per stage; variation: surface variation above which a map point is
+    an edge (``geometry.surface``); cell: its voxel edge, m (the defaults are those of
+    ``eval.edge_*``, chosen on synth_val_0); damping: the initial Levenberg-Marquardt damping of
+    each stage, as a share of the mean diagonal of the normal matrix; min_points: a step moves
+    only with at least this many edge points inside the cut-off; kernel / threshold: SPEC 4's
+    occlusion filter, which decides what is visible."""
 
     px: tuple = (8.0, 6.0, 4.0, 3.0)
     steps: int = 5
     variation: float = 0.04
-    cell: float = 0.08
+    cell: float = 0.06
     damping: float = 1e-3
     min_points: int = 10
     kernel: int = 5
