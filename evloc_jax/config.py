@@ -142,8 +142,8 @@ class EvalConfig:
     crop: tuple[int, ...] = ()
     # false = SPEC 10 (the PnP estimate is the result). true (an extension, not in the paper): the
     # estimate is then refined by aligning the map's edges (points of surface variation above
-    # edge_variation, voxel edge_cell m) with the event pixels, Gauss-Newton on a Tukey cost whose
-    # cut-off shrinks over the stages edge_align_px (px), edge_align_steps steps each
+    # edge_variation, voxel edge_cell m) with the event pixels, Levenberg-Marquardt on a Tukey cost
+    # whose cut-off shrinks over the stages edge_align_px (px), edge_align_steps steps each
     # (pose/edge_alignment.py, docs/evaluation.md)
     edge_align: bool = False
     edge_align_px: tuple[float, ...] = (8.0, 6.0, 4.0, 3.0)

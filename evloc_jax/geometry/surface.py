@@ -1,6 +1,6 @@
 """Surface variation of a point cloud: how far each point's neighbourhood is from a plane.
 
-    variation = surface_variation(points, valid, cell=0.08)   # (N,) in [0, 1/3]
+    variation = surface_variation(points, valid, cell=0.06)   # (N,) in [0, 1/3]
 
 For a point p, the neighbourhood is every valid point in the 3 x 3 x 3 block of voxels (edge
 ``cell`` metres) around p's voxel; with the eigenvalues l0 <= l1 <= l2 of its covariance the
@@ -12,7 +12,7 @@ Pure jnp, jit-friendly, static shapes: points are sorted by voxel key, each voxe
 sum and outer products relative to the voxel's centre, so float32 keeps its precision far from
 the origin) are segment sums, and each point gathers its 27 neighbour voxels by binary search.
 Cost O(27 N log N); no neighbour lists. A voxel grid has at most ``GRID`` cells per axis (1024:
-82 m at 8 cm), relative to the valid points' minimum; points beyond are clamped to the last cell.
+61 m at 6 cm), relative to the valid points' minimum; points beyond are clamped to the last cell.
 """
 
 from __future__ import annotations
@@ -34,15 +34,16 @@ def _voxel_keys(points, valid, cell):
 
 
 @jax.jit
-def surface_variation(points, valid, cell: float = 0.08):
+def surface_variation(points, valid, cell: float = 0.06):
     """Surface variation ``(N,)`` float32 of points ``(N, 3)`` metres (invalid rows: 0).
 
     Args:
         points: (N, 3) float, any frame (the variation is invariant to rigid motion, up to the
             voxel grid's placement).
         valid: (N,) bool; invalid points are neither scored nor anyone's neighbours.
-        cell: voxel edge in metres; the neighbourhood is a cube of 3 ``cell`` (choose ~2-3 times
-            the map's point spacing).
+        cell: voxel edge in metres; the neighbourhood is a cube of 3 ``cell`` (choose ~1.5-2
+            times the map's point spacing: 0.06 for the synthetic maps' 3.5 cm, as
+            ``eval.edge_cell``).
     """
     points = jnp.asarray(points, jnp.float32)
     valid = jnp.asarray(valid, bool)

@@ -104,8 +104,9 @@ def _bilinear(image, u, v):
 
 
 def _residuals(S, points, use_point, dist, intr, tau):
-    """Projections of ``points`` under S: (Y (N, 3), u, v, r = distance to the nearest event px,
-    use = seen, in view and within the cut-off ``tau``)."""
+    """Projections of ``points`` under S: (Y (N, 3), z = Y's depth clamped to >= 1 mm (so that
+    the Jacobian stays finite), u, v, r = distance to the nearest event px, use = seen, in view
+    and within the cut-off ``tau``)."""
     h, w = dist.shape
     Y = points @ S[:3, :3].T + S[:3, 3]
     z = jnp.maximum(Y[:, 2], 1e-3)
@@ -113,7 +114,7 @@ def _residuals(S, points, use_point, dist, intr, tau):
     v = intr.fy * Y[:, 1] / z + intr.cy
     r = _bilinear(dist, u, v)
     inside = use_point & (Y[:, 2] > 0.1) & (u >= 0) & (u < w - 1) & (v >= 0) & (v < h - 1)
-    return Y, u, v, r, inside & (r < tau)
+    return Y, z, u, v, r, inside & (r < tau)
 
 
 def _tukey_cost(r, use, use_point, tau):
@@ -127,9 +128,8 @@ def _levenberg_marquardt_step(S, lam, points, use_point, dist, grad_u, grad_v, i
     """One Levenberg-Marquardt step of the Tukey cost (iteratively reweighted Gauss-Newton on a
     left twist); the step is taken only when it lowers the cost (then the damping ``lam`` falls
     3x, else it rises 4x). Returns (S', lam', points used)."""
-    Y, u, v, r, use = _residuals(S, points, use_point, dist, intr, tau)
+    Y, z, u, v, r, use = _residuals(S, points, use_point, dist, intr, tau)
     x, y = Y[:, 0], Y[:, 1]
-    z = jnp.maximum(Y[:, 2], 1e-3)
     weight = jnp.where(use, (1.0 - (r / tau) ** 2) ** 2, 0.0)
     gu, gv = _bilinear(grad_u, u, v), _bilinear(grad_v, u, v)
     zero = jnp.zeros_like(z)
@@ -243,20 +243,20 @@ def refine_poses(S, points_init, event_frames, intrinsics, options: EdgeAlignmen
     if S.ndim != 3 or S.shape[1:] != (4, 4) or len(points_init) != len(S) or len(frames) != len(S):
         raise ValueError(f"refine_poses: need S (B, 4, 4), B maps and B frames; got {S.shape}, "
                          f"{len(points_init)} maps, {frames.shape}")
-    size = max(points_bucket(len(p)) for p in points_init)
-    points = np.zeros((len(S), size, 3), np.float32)
-    valid = np.zeros((len(S), size), bool)
-    for i, p in enumerate(points_init):
-        points[i, :len(p)] = p
-        valid[i, :len(p)] = True
+    def stack_padded(rows, size, dtype):  # B arrays (n_i, ...) -> (B, size, ...), valid (B, size)
+        out = np.zeros((len(rows), size) + np.shape(rows[0])[1:], dtype)
+        valid = np.zeros((len(rows), size), bool)
+        for i, row in enumerate(rows):
+            out[i, :len(row)] = row
+            valid[i, :len(row)] = True
+        return out, valid
+
+    points, valid = stack_padded(points_init, max(points_bucket(len(p)) for p in points_init),
+                                 np.float32)
     variation = np.asarray(_variation_batch(points, valid, float(options.cell)))
     edges = [np.flatnonzero(valid[i] & (variation[i] > options.variation)) for i in range(len(S))]
-    k = points_bucket(max(len(e) for e in edges), minimum=256)
-    edge_index = np.zeros((len(S), k), np.int32)
-    edge_valid = np.zeros((len(S), k), bool)
-    for i, e in enumerate(edges):
-        edge_index[i, :len(e)] = e
-        edge_valid[i, :len(e)] = True
+    edge_index, edge_valid = stack_padded(
+        edges, points_bucket(max(len(e) for e in edges), minimum=256), np.int32)
     intr = Intrinsics(*np.asarray(intrinsics, np.float32).T)
     mask = np.any(frames != 0, axis=-1)
     S_ref, used = align_edges_batch(jnp.asarray(S, jnp.float32), points, valid, edge_index,
