@@ -1,7 +1,7 @@
 """Experiment configuration: one TOML file -> frozen dataclasses.
 
 A file has a top-level ``seed`` and the sections ``[data]``, ``[model]``, ``[train]``, ``[eval]``;
-every key is optional (defaults follow SPEC.md and the authors' release). An unknown key or a
+every key is optional (defaults follow docs/method.md and the authors' release). An unknown key or a
 value of the wrong type raises one ``ValueError`` naming the key and the file. Lists become tuples
 so that a config is hashable and can be a static argument of ``jax.jit``.
 
@@ -24,13 +24,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-# channels of each event representation (SPEC 3); "grayscale" is the conventional-camera baseline
+# channels of each event representation (method.md §3); "grayscale" is the conventional-camera baseline
 REPRESENTATION_CHANNELS = {"tsts": 2, "ts": 2, "silc": 2, "voxel": 10, "count": 2, "grayscale": 1}
 
 
 @dataclass(frozen=True)
 class DataConfig:
-    """Which sequences, how samples are built (SPEC 1-7)."""
+    """Which sequences, how samples are built (method.md §1-7)."""
 
     dataset: str = "m3ed"  # "m3ed" | "mvsec"; synthetic sequences use the m3ed layout
     root: str = "data"  # folder holding <seq>_data.h5, <seq>_pose_gt.h5, <seq>_global.pcd
@@ -38,16 +38,16 @@ class DataConfig:
     train_cameras: tuple[str, ...] = ("left", "right")
     test_sequence: str = ""
     test_camera: str = "left"
-    # CSV id,tx,ty,tz,rx,ry,rz (SPEC 5); a missing file is generated once from perturbation_seed
+    # CSV id,tx,ty,tz,rx,ry,rz (method.md §5); a missing file is generated once from perturbation_seed
     test_perturbations: str = ""
     perturbation_seed: int = 0
     max_rot_deg: float = 5.0
     max_trans: float = 0.5  # metres
     max_z: float = 0.1  # metres, limit of |tz|
-    # training only, an extension (SPEC 5 is uniform in the box): this share of the training
-    # perturbations is scaled by one U(0, 1) factor, so offsets near zero are seen (0 = SPEC)
+    # training only, an extension (method.md §5 is uniform in the box): this share of the training
+    # perturbations is scaled by one U(0, 1) factor, so offsets near zero are seen (0 = the method)
     small_offset_p: float = 0.0
-    # training only, an extension (SPEC 6 drops them): also supervise the flow of the initial-view
+    # training only, an extension (method.md §6 drops them): also supervise the flow of the initial-view
     # pixels whose point projects outside the true image (geometry/flow_target.py)
     target_out_of_view: bool = False
     margin: int = 70  # pose indices skipped at each end of a sequence
@@ -70,7 +70,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Mirrors the models' RAFTConfig (SPEC 8); the image size comes from ``data.crop``."""
+    """Mirrors the models' RAFTConfig (method.md §8); the image size comes from ``data.crop``."""
 
     event_channels: int = 2
     feature_dim: int = 256
@@ -90,7 +90,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation (SPEC 9). ``weight_decay`` is the paper's 1e-4 (the release uses 5e-5)."""
+    """Optimisation (method.md §9). ``weight_decay`` is the paper's 1e-4 (the release uses 5e-5)."""
 
     lr: float = 4e-5
     weight_decay: float = 1e-4
@@ -128,19 +128,19 @@ class TrainConfig:
 @dataclass(frozen=True)
 class EvalConfig:
     iters: int = 24
-    metric: str = "exact"  # "exact" | "reference" (SPEC 11)
+    metric: str = "exact"  # "exact" | "reference" (method.md §11)
     max_reproj_error: float = 12.0  # pixels
-    # 1 = SPEC 10 (one flow + PnP). n > 1 (an extension, not in the paper): re-project the map at
+    # 1 = method.md §10 (one flow + PnP). n > 1 (an extension, not in the paper): re-project the map at
     # the estimate and run flow + PnP again, n - 1 more times (evaluate.py)
     passes: int = 1
-    # 1 = SPEC 10 (PnP on every depth pixel). < 1 (an extension, needs model.confidence): PnP only on
+    # 1 = method.md §10 (PnP on every depth pixel). < 1 (an extension, needs model.confidence): PnP only on
     # this share of each sample's depth pixels, those the confidence head trusts most
     confident_share: float = 1.0
     # (H, W) of the centred test crop, pixels; empty: data.crop. The network is fully convolutional
     # (without the OAM, whose FC fixes the size), so it can be tested on more of the image than it
     # was trained on: a wider view separates rotation from translation better (docs/results.md)
     crop: tuple[int, ...] = ()
-    # false = SPEC 10 (the PnP estimate is the result). true (an extension, not in the paper): the
+    # false = method.md §10 (the PnP estimate is the result). true (an extension, not in the paper): the
     # estimate is then refined by aligning the map's edges (points of surface variation above
     # edge_variation, voxel edge_cell m) with the event pixels, Levenberg-Marquardt on a Tukey cost
     # whose cut-off shrinks over the stages edge_align_px (px), edge_align_steps steps each
@@ -285,7 +285,7 @@ def _validate(cfg: Config, source: str) -> None:
                          "(0, 1/3) (a surface variation; 0.04 picks creases in a 1 cm-noise map)")
     if not 0.0 < cfg.eval.confident_share <= 1.0:
         raise ValueError(f"{source}: eval.confident_share = {cfg.eval.confident_share} must lie in "
-                         "(0, 1] (1 = every depth pixel goes to PnP, SPEC 10)")
+                         "(0, 1] (1 = every depth pixel goes to PnP, method.md §10)")
     if cfg.eval.confident_share < 1.0 and not cfg.model.confidence:
         raise ValueError(f"{source}: eval.confident_share = {cfg.eval.confident_share} needs the "
                          "confidence head: set model.confidence = true (and weights that have it)")

@@ -3,7 +3,7 @@
     python experiments/ablations.py --data data/synthetic [--cache DIR] [--rows tsts,ts,...]
 
 Rows (every row: configs/synthetic_small.toml with a reduced budget, seed 0):
-  tsts, ts, voxel       representation (SPEC 3), OAM off, exact labels, from scratch: training
+  tsts, ts, voxel       representation (method.md §3), OAM off, exact labels, from scratch: training
                         scenes synth_train_0..9, 1 epoch (292 steps of batch 4)
   bias_off              fine-tuning of the main TS run (``--bias-init``, default
                         runs/synthetic_small: configs/synthetic_small.toml's full training) on

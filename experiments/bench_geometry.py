@@ -1,4 +1,4 @@
-"""Speed of the depth map + occlusion filter (SPEC 4): jitted JAX against plain vectorised numpy.
+"""Speed of the depth map + occlusion filter (method.md §4): jitted JAX against plain vectorised numpy.
 
 Run from the repository root (after ``pip install -e .``, or with ``PYTHONPATH=.``):
     python experiments/bench_geometry.py [--points 1000000] [--height 600] [--width 960] [--repeats 7]

@@ -1,22 +1,22 @@
-"""The border bias of SPEC 6's target flow, and what a network does with it (docs/results.md).
+"""The border bias of method.md §6's target flow, and what a network does with it (docs/results.md).
 
     python experiments/border_bias.py --ckpt evloc_jax/assets/demo_small.pth --data data/synthetic \
         [--set "data.cache_dir='DIR'"] [--band 10] [--threshold 8] [--iters 12]
 
-SPEC 6 keeps a point's flow only when the point is seen in both views, so near a border only the
+method.md §6 keeps a point's flow only when the point is seen in both views, so near a border only the
 flows that stay inside the image are supervised, and those point inwards on average.
 ``geometry.flow_target.target_flow(..., out_of_view=True)`` keeps the others too (the training
 option ``data.target_out_of_view``). On the held-out scenes (``synthetic_benchmark``'s test
 sequences, their fixed perturbations, centred crop) this prints:
 
 - the mean ``du`` over the ``--band`` left and right columns and the mean ``dv`` over the top and
-  bottom rows, for SPEC 6's target, for the target with every flow kept, and for the network's
+  bottom rows, for method.md §6's target, for the target with every flow kept, and for the network's
   flow on all depth pixels;
 - for the pixels whose point leaves the view: how many per sample, the share whose predicted
   match still lands inside the image (PnP keeps those), their EPE against the kept flow and how
   far the prediction falls short of it along the true direction (px);
 - the refined / initial median ratios of PnP on the network's flow as it is, without those
-  pixels, and on SPEC 6's supervised pixels only.
+  pixels, and on method.md §6's supervised pixels only.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def leaving_pixels(pred, kept_flow, leaving) -> tuple[float, float, float]:
 def heldout_flows(cfg, model, variables, iters: int) -> dict:
     """The network's flow on the held-out samples (``TEST_SEQUENCES``, their fixed perturbations,
     centred crop) and what they are judged against, stacked over the samples:
-    pred (N, H, W, 2) px; spec_flow / spec_mask: SPEC 6's target; kept_flow / kept_mask: the
+    pred (N, H, W, 2) px; spec_flow / spec_mask: method.md §6's target; kept_flow / kept_mask: the
     target with every flow kept (``out_of_view=True``); depth (N, H, W) in [0, 1] (times
     ``data.max_depth`` = metres); S_true (N, 4, 4) float64; intrinsics (N, 4); with the
     confidence head also confidence (N, H, W) logits."""
@@ -158,7 +158,7 @@ def main() -> int:
     print(f"{len(pred)} held-out samples ({', '.join(TEST_SEQUENCES)}), weights {a.ckpt}, "
           f"{a.iters} iterations; mean flow in the {a.band} px border bands [px]")
     print(f"{'':36s}{'du left':>9s}{'du right':>9s}{'dv top':>9s}{'dv bottom':>10s}")
-    rows = (("target, SPEC 6 (seen in both views)", h["spec_flow"], spec_mask),
+    rows = (("target, method.md §6 (seen in both views)", h["spec_flow"], spec_mask),
             ("target, every flow kept", kept_flow, kept_mask),
             ("network, every depth pixel", pred, depth > 0))
     for name, flow, mask in rows:
@@ -173,10 +173,10 @@ def main() -> int:
     init_t, init_r = pose_error(np.tile(np.eye(4), (len(S_true), 1, 1)), S_true)
     for name, keep in (("PnP on the network's flow", None),
                        ("... without the pixels whose point leaves the view", ~leaving),
-                       ("... on SPEC 6's supervised pixels only", spec_mask)):
+                       ("... on method.md §6's supervised pixels only", spec_mask)):
         flow = pred.copy()
         if keep is not None:
-            flow[~keep] = 1e6  # such a match lands outside the image: PnP drops it (SPEC 10)
+            flow[~keep] = 1e6  # such a match lands outside the image: PnP drops it (method.md §10)
         results = solve_pnp_batch(flow, depth * cfg.data.max_depth, h["intrinsics"],
                                   options=options)
         t, r = pose_error(np.stack([res.pose for res in results]), S_true)

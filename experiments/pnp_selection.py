@@ -117,7 +117,7 @@ def main() -> int:
 
     print(f"{len(pred)} held-out samples, weights {a.ckpt}, {a.iters} iterations, PnP {a.threshold:g} px")
     print(f"{'PnP on':44s} {'pixels':>8s} {'t ratio':>7s} {'r ratio':>7s} {'outl.':>6s}")
-    row("every depth pixel (SPEC 10)", valid)
+    row("every depth pixel (method.md §10)", valid)
     for share in a.shares:
         row(f"oracle, pixels: best {share:g} per sample", best_pixels(error, valid, share))
     for block in a.blocks:

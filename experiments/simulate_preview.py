@@ -89,7 +89,7 @@ def main(argv=None) -> int:
         stop = int(np.searchsorted(ev["t"], ts[i], side="right"))
         frame = event_frame(ev["x"][start:stop], ev["y"][start:stop], ev["p"][start:stop], h, w)
         X_L = pts @ Ln[i][:3, :3].T + Ln[i][:3, 3]
-        crop = (X_L[:, 0] > -1) & (X_L[:, 0] < 10) & (X_L[:, 1] > -5) & (X_L[:, 1] < 5)  # SPEC 2
+        crop = (X_L[:, 0] > -1) & (X_L[:, 0] < 10) & (X_L[:, 1] > -5) & (X_L[:, 1] < 5)  # method.md §2
         X_C = X_L[crop] @ T_C_L[:3, :3].T + T_C_L[:3, 3]
         depth = projected_depth(X_C, intr, h, w, cfg.map_spacing)
         dimg = depth_colour(depth)

@@ -13,11 +13,11 @@
    copied beside it as ``demo_small.toml``; through ``models.release``), which is what is
    evaluated. The shipped ``evloc_jax/assets/demo_small.pth`` is the export of the longer chain
    of ``experiments/synthetic_chain.py``; evaluate it with ``--ckpt``;
-3. evaluates (SPEC 10, 11) on each held-out sequence, left camera, with the fixed perturbation CSV
+3. evaluates (method.md §10, 11) on each held-out sequence, left camera, with the fixed perturbation CSV
    ``experiments/perturbations/<seq>_left.csv`` (+-5 deg, +-0.5 m, |z| <= 0.1 m, perturbation
-   seeds 0 and 1, generated once), and prints the SPEC 11 table per sequence and over both, the
+   seeds 0 and 1, generated once), and prints the method.md §11 table per sequence and over both, the
    refined / initial ratios of the medians, and whether the proof holds: both median ratios
-   <= 0.5 and fewer than 5 % outliers (PnP failures, SPEC 10).
+   <= 0.5 and fewer than 5 % outliers (PnP failures, method.md §10).
 Results (tables, summary.json, per-sample CSVs, plots) go to ``--out``.
 """
 
@@ -119,9 +119,9 @@ def proof_lines(summary: dict) -> tuple[list[str], bool]:
              f"outliers {summary['outliers']} of {summary['evaluated']} = {100 * out_frac:.1f} % "
              f"(need < 5 %)",
              f"proof: {'PASS' if ok else 'FAIL'}"]
-    if "pnp" in summary:  # eval.edge_align: also the PnP estimate alone (SPEC 10), for comparison
+    if "pnp" in summary:  # eval.edge_align: also the PnP estimate alone (method.md §10), for comparison
         pnp = summary["pnp"]
-        lines.insert(1, f"  before the edge alignment (PnP, SPEC 10): translation "
+        lines.insert(1, f"  before the edge alignment (PnP, method.md §10): translation "
                         f"{pnp['t_median_cm'] / init['t_median_cm']:.3f}, rotation "
                         f"{pnp['r_median_deg'] / init['r_median_deg']:.3f}")
     return lines, ok

@@ -80,7 +80,7 @@ def test_undistort_inverts_the_distortion_model(model):
     if model == "radtan":  # M3ED-like
         intr, D, dist = Intrinsics(1030.0, 1030.0, 635.0, 365.0), [-0.36, 0.14, 0.001, -0.0005], _distort_radtan
         xy = rng.uniform([-0.5, -0.3], [0.5, 0.3], size=(200, 2))
-    else:  # MVSEC indoor_flying left (SPEC 13)
+    else:  # MVSEC indoor_flying left (method.md §13)
         intr = Intrinsics(226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847)
         D = [-0.048031442223833355, 0.011330957517194437, -0.055378166304281135, 0.021500973881459395]
         dist = _distort_equidistant

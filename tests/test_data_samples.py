@@ -12,7 +12,7 @@ from evloc_jax.data.samples import EmptyViewError, SampleSource, assemble
 from evloc_jax.data.splits import load_test_perturbations, pose_range, train_perturbation, train_ids
 
 H, W = 40, 64
-# the SPEC 5 perturbation box of _cfg: tx, ty (m), tz (m, |tz| <= 0.1), rx, ry, rz (rad)
+# the method.md §5 perturbation box of _cfg: tx, ty (m), tz (m, |tz| <= 0.1), rx, ry, rz (rad)
 BOX = np.array([0.5, 0.5, 0.1, *np.deg2rad([5.0] * 3)])
 
 
@@ -36,7 +36,7 @@ def _project(P, intr):
 
 
 def _splat(P, intr):
-    """1 at the truncated pixel of every point in front (SPEC 4 pixel rule), (H, W, 1)."""
+    """1 at the truncated pixel of every point in front (method.md §4 pixel rule), (H, W, 1)."""
     u, v = _project(P, intr)
     ok = (P[:, 2] > 0) & (u >= 0.1) & (u < W) & (v >= 0.1) & (v < H)
     img = np.zeros((H, W, 1), np.float32)
@@ -161,7 +161,7 @@ def test_splits_and_margins():
 
 
 def test_training_perturbations_and_small_offsets():
-    # p = 0 (SPEC 5) is the plain uniform box, drawing exactly what rng.uniform(-1, 1, 6) draws
+    # p = 0 (method.md §5) is the plain uniform box, drawing exactly what rng.uniform(-1, 1, 6) draws
     plain = np.stack([train_perturbation(np.random.default_rng(s), 5.0, 0.5, 0.1) for s in range(4)])
     expect = np.stack([np.random.default_rng(s).uniform(-1, 1, 6) * BOX for s in range(4)])
     np.testing.assert_array_equal(plain, expect)
@@ -191,7 +191,7 @@ def test_authors_csv_and_generated_file(shared_file, tmp_path):
 
     write_perturbations(tmp_path / "copy.csv", params)
     np.testing.assert_array_equal(read_perturbations(tmp_path / "copy.csv"), params)
-    # a missing file is generated once from the seed, in the SPEC 5 ranges, and then kept
+    # a missing file is generated once from the seed, in the method.md §5 ranges, and then kept
     new = tmp_path / "gen.csv"
     a = load_test_perturbations(new, 50, seed=3)
     assert new.exists() and a.shape == (50, 6)
@@ -244,7 +244,7 @@ def test_source_on_a_tiny_m3ed_file(tmp_path):
              for k in range(12) for e in range(3)] for src in (small, full)]
     assert np.mean(norm[0]) < 0.75 * np.mean(norm[1]), norm
     # data.target_out_of_view reaches the training targets only: more supervised pixels there,
-    # the same ones where both are supervised, and test samples keep SPEC 6's target
+    # the same ones where both are supervised, and test samples keep method.md §6's target
     wide = SampleSource(_cfg(tmp_path, target_out_of_view=True, augment=False), "train")
     added = 0
     for k in range(12):

@@ -31,7 +31,7 @@ def test_demo_help_and_missing_checkpoint(tmp_path, capsys):
 
 def count_frame(window, representation, height, width):
     """Stand-in for data.samples.event_frame while the events package is not there: normalised
-    per-polarity event counts (SPEC 3's normalisation), written in plain numpy."""
+    per-polarity event counts (method.md §3's normalisation), written in plain numpy."""
     frame = np.zeros((height, width, 2), np.float32)
     np.add.at(frame, (np.asarray(window.y), np.asarray(window.x), np.asarray(window.p, np.int64)), 1.0)
     return (frame / frame.max() if frame.max() > 0 else frame), len(window.t) == 0

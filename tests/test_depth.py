@@ -36,7 +36,7 @@ def zbuffer_loop(points, valid, intr, h, w):
 
 
 def occlusion_loop(depth, intr, k, threshold):
-    """Slow reference of SPEC 4, per pixel and per neighbour, in float64."""
+    """Slow reference of method.md §4, per pixel and per neighbour, in float64."""
     h, w = depth.shape
     d = depth.astype(np.float64)
     out = d.copy()

@@ -223,7 +223,7 @@ STARTS = [(([0, 1, 0], 1.5), (0.05, 0.0, 0.02)), (([1, 0, 0.5], -1.5), (0.0, 0.0
 
 
 def initial_view(X_true, axis, angle_deg_, shift):
-    """The perturbation S (SPEC 5) and the map as the initial camera sees it, S^-1 X_true."""
+    """The perturbation S (method.md §5) and the map as the initial camera sees it, S^-1 X_true."""
     S = transform(rotation(axis, np.radians(angle_deg_)), shift)
     S_inv = np.linalg.inv(S)
     return S, (X_true @ S_inv[:3, :3].T + S_inv[:3, 3]).astype(np.float32)
@@ -349,5 +349,5 @@ def test_evaluate_with_edge_alignment_on_a_simulated_sequence(tmp_path):
     pnp_r, ref_r = np.median(p["ref_r_deg"]), np.median(a["ref_r_deg"])
     assert pnp_r > 1.0 and ref_r < 0.9 * pnp_r, (pnp_r, ref_r)
     assert aligned.summary["pnp"]["r_median_deg"] == pytest.approx(pnp_r)
-    assert "PnP (SPEC 10)" in aligned.table and "edge-aligned" in aligned.table
-    assert "PnP (SPEC 10)" not in plain.table
+    assert "PnP alone" in aligned.table and "edge-aligned" in aligned.table
+    assert "PnP alone" not in plain.table

@@ -62,8 +62,8 @@ def tiny_set(tmp_path_factory):
 
 def dense_oracle(max_depth: float):
     """Flow of every depth pixel to where its 3D point lands under the true perturbation S,
-    written in plain numpy (SPEC 5: x_true = S X_init), + 0.5 px so that the truncation of
-    SPEC 10 rounds to the nearest pixel instead of biasing by half a pixel."""
+    written in plain numpy (method.md §5: x_true = S X_init), + 0.5 px so that the truncation of
+    method.md §10 rounds to the nearest pixel instead of biasing by half a pixel."""
 
     def predict(batch):
         out = np.zeros(batch["flow"].shape, np.float32)
@@ -178,7 +178,7 @@ def test_target_flow_oracle_epe_f1_and_limit(tiny_set):
 
 
 def test_reference_metric_and_empty_views(tiny_set, tmp_path):
-    """metric="reference": a (near) perfect estimate scores |(I - R) t| (SPEC 11, numpy), rotation
+    """metric="reference": a (near) perfect estimate scores |(I - R) t| (method.md §11, numpy), rotation
     as "exact". A perturbation that turns the camera around gives an empty view: counted, listed,
     not in the statistics, no crash."""
     import dataclasses
@@ -210,7 +210,7 @@ def test_reference_metric_and_empty_views(tiny_set, tmp_path):
 
 
 def test_refined_depth_is_the_true_view_for_a_perfect_estimate(tiny_set):
-    """SPEC 5 direction: with S_est = S the refined view is the true one, with S_est = I it is the
+    """method.md §5 direction: with S_est = S the refined view is the true one, with S_est = I it is the
     initial view, i.e. the sample's depth input (computed by data/geometry independently)."""
     from evloc_jax.data.samples import SampleSource
     from evloc_jax.pose.evaluate import local_map, refined_and_true_depth

@@ -9,7 +9,7 @@ from evloc_jax.events import event_frame, normalize, pad_events, stack_windows, 
 
 
 def slow_tsts(x, y, t, p, height, width, radius=6, alpha=15.0, r=1, beta=0.7, relative=False):
-    """Per-event numpy loop written from SPEC 3 (float32; absolute times, or relative for 'window')."""
+    """Per-event numpy loop written from method.md §3 (float32; absolute times, or relative for 'window')."""
     t0 = int(t[0])
     times = (t - t0 if relative else t).astype(np.float32)
     S = np.zeros((2, height, width), np.float32)

@@ -1,4 +1,4 @@
-"""flow_target: ground-truth flow between the initial and the true pose (SPEC 6)."""
+"""flow_target: ground-truth flow between the initial and the true pose (method.md §6)."""
 
 import jax
 import jax.numpy as jnp
@@ -74,7 +74,7 @@ def test_pure_translation_gives_the_analytic_flow():
 
 def test_out_of_view_keeps_the_flows_that_leave_the_image():
     # The analytic case on a plane 8 px wider than the view on every side, so that every initial
-    # pixel holds a point: SPEC 6 drops the pixels whose point leaves the true image (the last 5
+    # pixel holds a point: method.md §6 drops the pixels whose point leaves the true image (the last 5
     # columns and 3 rows); out_of_view keeps them all, with the same flow, the floor of a
     # projection outside the image.
     Z, du, dv = 3.0, 5, 3

@@ -1,6 +1,6 @@
-"""Tests of evloc_jax.pose.pnp: correspondences from flow and the PoseLib solve (SPEC 10).
+"""Tests of evloc_jax.pose.pnp: correspondences from flow and the PoseLib solve (method.md §10).
 
-Synthetic samples are built here with plain numpy (SPEC 4-6 without the occlusion filter:
+Synthetic samples are built here with plain numpy (method.md §4-6 without the occlusion filter:
 random points need none): project with the initial and the true pose, z-buffer both, keep the
 points that win in both, flow = uv_true_int - uv_init_int at the initial-pose pixel.
 """
@@ -33,7 +33,7 @@ def euler_rzryrx(rx, ry, rz):
 
 
 def sample_perturbation(rng, max_rot=np.deg2rad(5.0), max_t=0.5, max_z=0.1):
-    """S = Trans(t) @ Rz Ry Rx (SPEC 5)."""
+    """S = Trans(t) @ Rz Ry Rx (method.md §5)."""
     rx, ry, rz = rng.uniform(-max_rot, max_rot, 3)
     t = np.array([rng.uniform(-max_t, max_t), rng.uniform(-max_t, max_t), rng.uniform(-max_z, max_z)])
     S = np.eye(4)
@@ -43,7 +43,7 @@ def sample_perturbation(rng, max_rot=np.deg2rad(5.0), max_t=0.5, max_z=0.1):
 
 
 def zbuffer(X, intr, height, width):
-    """Integer pixels (SPEC 4) and a bool 'wins its pixel' per point; -1 pixels for invisible."""
+    """Integer pixels (method.md §4) and a bool 'wins its pixel' per point; -1 pixels for invisible."""
     fx, fy, cx, cy = intr
     z = X[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -82,7 +82,7 @@ def synthetic_sample(rng, n_points=40000, intr=INTR, height=H, width=W):
 
 
 def pose_error(S_est, S_true):
-    """(cm, deg) of S_est^-1 S_true (SPEC 11, exact metric)."""
+    """(cm, deg) of S_est^-1 S_true (method.md §11, exact metric)."""
     D = np.linalg.inv(S_est) @ S_true
     R = D[:3, :3]
     # atan2 of (sin, cos): unlike arccos of the trace, not thrown off at small angles by a

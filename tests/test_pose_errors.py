@@ -1,4 +1,4 @@
-"""pose errors (SPEC 11): exact metric and the release's reference metric."""
+"""pose errors (method.md §11): exact metric and the release's reference metric."""
 
 import jax
 import numpy as np
@@ -42,7 +42,7 @@ def test_reference_metric_reproduces_the_published_offset(shared_file):
     t, r = pose_error(S, S, metric="reference")
     t, r = np.asarray(t), np.asarray(r)
     assert t.shape == (420,)
-    assert abs(t.mean() - 2.74) < 0.005 and abs(np.median(t) - 2.58) < 0.005  # SPEC 11
+    assert abs(t.mean() - 2.74) < 0.005 and abs(np.median(t) - 2.58) < 0.005  # method.md §11
     assert r.max() < 1e-3  # the conjugated quaternion is an exact inverse rotation
     # Independent expectation: |(I - R) t| per sample.
     np.testing.assert_allclose(t, 100 * np.linalg.norm(S[:, :3, 3] - np.einsum("nij,nj->ni", S[:, :3, :3], S[:, :3, 3]), axis=1), rtol=1e-4, atol=1e-4)
@@ -51,7 +51,7 @@ def test_reference_metric_reproduces_the_published_offset(shared_file):
 def test_initial_errors_of_the_authors_test_set(shared_file):
     S = se3.params_to_transform(se3.read_perturbations(shared_file(CSV)))
     t, r = pose_error(np.eye(4, dtype=np.float32), S)  # the initial pose: no correction at all
-    assert abs(float(np.mean(t)) - 40.3) < 0.1  # SPEC 11: 40.3 cm / 4.91 deg
+    assert abs(float(np.mean(t)) - 40.3) < 0.1  # method.md §11: 40.3 cm / 4.91 deg
     assert abs(float(np.mean(r)) - 4.91) < 0.01
 
 

@@ -118,7 +118,7 @@ def test_frames_chain_map_to_the_rendering_camera(seq):
         right = (np.linalg.inv(T_L_R) @ np.c_[got, np.ones(3)].T).T[:, :3]
         want_r = (np.linalg.inv(T_W_C[i] @ world.T_Cl_Cr) @ np.c_[X_W, np.ones(3)].T).T[:, :3]
         np.testing.assert_allclose(right, want_r, atol=1e-9)
-    # the map lies on the scene's surfaces and the SPEC 2 crop box keeps what the camera sees
+    # the map lies on the scene's surfaces and the method.md §2 crop box keeps what the camera sees
     pts = read_pcd_xyz(seq.global_pcd).astype(np.float64)
     assert pts.shape[0] > 1000
     X_Li = (Ln[2][:3, :3] @ pts.T).T + Ln[2][:3, 3]
@@ -199,7 +199,7 @@ def test_the_m3ed_reader_reads_a_simulated_sequence(seq):
         win = s.event_window(2, "left")
         with h5py.File(seq.data) as f:
             t = f["prophesee/left/t"][()]
-        n_expected = int(((t > 100_000) & (t <= 200_000)).sum())  # SPEC 1: (t_i - 100 ms, t_i]
+        n_expected = int(((t > 100_000) & (t <= 200_000)).sum())  # method.md §1: (t_i - 100 ms, t_i]
         assert len(win.t) == n_expected
         local = s.local_map(2, "left")
         world = build_world(TINY, 1)

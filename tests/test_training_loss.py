@@ -7,7 +7,7 @@ from evloc_jax.training.loss import flow_metrics, sequence_loss
 
 
 def reference_loss(preds, target, mask, gamma):
-    """Slow numpy reference of SPEC 9, pixel by pixel."""
+    """Slow numpy reference of method.md §9, pixel by pixel."""
     n, b, h, w, _ = preds.shape
     total = 0.0
     for i in range(n):

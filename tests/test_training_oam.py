@@ -1,4 +1,4 @@
-"""OAM targets (SPEC 6, 8) with the geometry package, and which parameters each variant trains."""
+"""OAM targets (method.md §6, 8) with the geometry package, and which parameters each variant trains."""
 
 import jax
 import jax.numpy as jnp

@@ -1,10 +1,10 @@
-"""Crop and training augmentation (SPEC 7), on the host in numpy/OpenCV.
+"""Crop and training augmentation (method.md §7), on the host in numpy/OpenCV.
 
 Every transform acts on the three things that must stay consistent: the event frame (H, W, C),
 the local map points (N, 3) in the true camera frame, and the intrinsics [fx, fy, cx, cy]:
 
 - mirror: points x -> -x, frame columns reversed, cx -> W - cx. With the truncation convention of
-  SPEC 4 (pixel j covers [j, j+1)), u -> W - u sends pixel j to W - 1 - j: exactly the flip.
+  method.md §4 (pixel j covers [j, j+1)), u -> W - u sends pixel j to W - 1 - j: exactly the flip.
 - rotation by ``angle`` about the optical axis: points X -> Rz(angle) X. Their projections move by
   the affine map u' - c = A (u - c), A = diag(fx, fy) R2(angle) diag(1/fx, 1/fy) (exact for any
   fx, fy because Rz keeps z; a rotation about the principal point only when fx == fy). The frame

@@ -1,4 +1,4 @@
-"""A lazily read M3ED sequence (layout in SPEC 13): events, poses, calibration, local maps.
+"""A lazily read M3ED sequence (layout in method.md §13): events, poses, calibration, local maps.
 
 Files, for sequence ``<seq>`` under ``root``: ``<seq>_data.h5`` (events, calibration, OVC images),
 ``<seq>_pose_gt.h5`` (poses) and ``<seq>_global.pcd`` (the map, first-LiDAR frame L0). HDF5 files
@@ -80,8 +80,8 @@ class M3EDSequence:
     Args:
       root: folder holding the three files.
       name: sequence name ``<seq>``.
-      window_us: event window length (us), SPEC 1: 100 ms.
-      local_map_x, local_map_y: the LiDAR-frame crop box (metres), SPEC 2.
+      window_us: event window length (us), method.md §1: 100 ms.
+      local_map_x, local_map_y: the LiDAR-frame crop box (metres), method.md §2.
     """
 
     def __init__(self, root: str | os.PathLike, name: str, *, window_us: int = 100_000,
@@ -214,7 +214,7 @@ class M3EDSequence:
         return self._map
 
     def local_map(self, index: int, camera: str = "left") -> np.ndarray:
-        """SPEC 2: map points in the camera frame at pose ``index``, (M, 3) float32 metres.
+        """method.md §2: map points in the camera frame at pose ``index``, (M, 3) float32 metres.
 
         L0 -> Ln by ``Ln_T_L0[index]``, keep the LiDAR-frame crop box, then LiDAR -> camera."""
         index = self.check_index(index)

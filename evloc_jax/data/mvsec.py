@@ -1,4 +1,4 @@
-"""A lazily read MVSEC sequence (SPEC 13): DAVIS events, poses, and a map accumulated from the
+"""A lazily read MVSEC sequence (method.md §13): DAVIS events, poses, and a map accumulated from the
 Velodyne scans.
 
 Conversions: event times seconds -> int64 microseconds since the first event of the sequence (the
@@ -20,7 +20,7 @@ import numpy as np
 from evloc_jax.data import h5util, splits
 from evloc_jax.data.m3ed import CameraCalib, EventWindow, local_map_cols
 
-# SPEC 13: indoor_flying, left DAVIS (equidistant model), 346 x 260
+# method.md §13: indoor_flying, left DAVIS (equidistant model), 346 x 260
 DEFAULT_INTRINSICS = (226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847)
 DEFAULT_DISTORTION = (-0.048031442223833355, 0.011330957517194437, -0.055378166304281135,
                       0.021500973881459395)
@@ -128,7 +128,7 @@ class MVSECSequence:
     Args:
       data_path, gt_path: the two HDF5 files.
       calib: a Kalibr YAML path, or a dict like :func:`read_kalibr_calib` returns, or None for the
-        SPEC defaults (indoor_flying left).
+        method.md defaults (indoor_flying left).
       T_cam_lidar: (4, 4) Velodyne -> DAVIS; overrides the YAML. Needed for the map only.
       voxel: map voxel size (metres); window_us: event window; undistort: undistort event pixels
         (equidistant model) and keep the pinhole intrinsics.

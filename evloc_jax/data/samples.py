@@ -1,4 +1,4 @@
-"""Sample assembly (SPEC 1, 4-7): event frame + depth input + target flow + mask + intrinsics.
+"""Sample assembly (method.md §1, 4-7): event frame + depth input + target flow + mask + intrinsics.
 
 :func:`assemble` is the pure part (arrays in, arrays out): augment at full resolution (mirror,
 then rotation), crop (the principal point moves by the offset), then compute the initial-pose

@@ -1,4 +1,4 @@
-"""Train / test splits (SPEC 1, 5) and the fixed test perturbations.
+"""Train / test splits (method.md §1, 5) and the fixed test perturbations.
 
 A sample is identified by (sequence, camera, pose index). Both splits skip ``margin`` (70) pose
 indices at each end of a sequence; training uses every sequence of ``train_sequences`` with every
@@ -52,7 +52,7 @@ def load_test_perturbations(path: str | os.PathLike, n: int, *, seed: int, max_r
     """(n, 6) [tx, ty, tz, rx, ry, rz] (metres, radians) of a test set, one row per sample.
 
     A present file must have exactly ``n`` rows (else ValueError); a missing file is generated once
-    from ``seed`` (SPEC 5 distribution) and written atomically, never regenerated silently."""
+    from ``seed`` (method.md §5 distribution) and written atomically, never regenerated silently."""
     from evloc_jax.geometry import se3
 
     path = Path(path)
@@ -76,10 +76,10 @@ def load_test_perturbations(path: str | os.PathLike, n: int, *, seed: int, max_r
 
 def train_perturbation(rng: np.random.Generator, max_rot_deg: float, max_trans: float,
                        max_z: float, small_offset_p: float = 0.0) -> np.ndarray:
-    """(6,) [tx, ty, tz, rx, ry, rz] of one training sample from its own rng (SPEC 5 ranges).
+    """(6,) [tx, ty, tz, rx, ry, rz] of one training sample from its own rng (method.md §5 ranges).
 
     Each component is uniform in its range; with probability ``small_offset_p`` (an extension,
-    0 = SPEC) the whole vector is then scaled by one factor ~ U(0, 1), so the network also sees
+    0 = the method) the whole vector is then scaled by one factor ~ U(0, 1), so the network also sees
     initial poses close to the true one (uniform boxes make a < 1 deg offset on all three angles
     rare: ~0.2 % at +-5 deg).
     """

@@ -1,4 +1,4 @@
-"""evloc_jax.events: event streams, windows and the event representations (SPEC 1 and 3).
+"""evloc_jax.events: event streams, windows and the event representations (method.md §1 and 3).
 
 Every representation is ``fn(x, y, t, p, *, height, width, ..., valid=None) -> (H, W, C)``
 float32 (raw, channels-last, channel 0 = positive polarity where channels are polarities);

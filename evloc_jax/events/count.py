@@ -1,4 +1,4 @@
-"""Event count (SPEC 3): the number of events per pixel and polarity."""
+"""Event count (method.md §3): the number of events per pixel and polarity."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Normalisation of an event frame (SPEC 3): negatives to 0, then divide by the maximum."""
+"""Normalisation of an event frame (method.md §3): negatives to 0, then divide by the maximum."""
 
 from __future__ import annotations
 

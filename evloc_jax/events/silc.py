@@ -1,4 +1,4 @@
-"""SILC, the speed-invariant time surface (Manderscheid et al. 2019, SPEC 3), as a lax.scan.
+"""SILC, the speed-invariant time surface (Manderscheid et al. 2019, method.md §3), as a lax.scan.
 
 Per event at (x, y) in channel p: every pixel of the (2R+1)^2 window whose value is >= the
 centre's current value is decreased by 1 (and clipped at 0, so values stay in [0, (2R+1)^2]);

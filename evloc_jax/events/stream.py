@@ -1,6 +1,6 @@
 """An event stream on the host: x, y, t, p numpy arrays plus the sensor size, validated once.
 
-Conventions (SPEC 0 and 13): ``x`` is the pixel column, ``y`` the row, ``t`` int64 microseconds,
+Conventions (method.md §0 and 13): ``x`` is the pixel column, ``y`` the row, ``t`` int64 microseconds,
 ``p`` 1 for a positive (brightness increase) event and 0 for a negative one. Events are sorted by
 time (non-decreasing). Constructors convert the two dataset layouts into this one:
 M3ED (``p`` in {0, 1}, ``t`` already int64 microseconds) and MVSEC (one (N, 4) float64 array of

@@ -1,4 +1,4 @@
-"""Time surface (TS, SPEC 3): the latest timestamp per pixel and polarity minus the window start."""
+"""Time surface (TS, method.md §3): the latest timestamp per pixel and polarity minus the window start."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""TSTS, the time surface with temporal decay and denoising of EVLoc (SPEC section 3).
+"""TSTS, the time surface with temporal decay and denoising of EVLoc (method.md §3).
 
 The reference implementation: a ``lax.scan`` over the events in time order. Per event only a
 (2P+1)^2 patch (P = max(R, r)) of the event's polarity channel is read and written with
@@ -151,7 +151,7 @@ def tsts(
     or int32/float32 times relative to ``t_origin`` (device call: jit/vmap, e.g. ``pad_events``
     output with ``t_origin=padded.t_origin``). ``t_start``: window start in the units of ``t``,
     default the first valid event. ``valid``: (N,) bool mask, padding events (False) change
-    nothing. ``clip``: "release" (clip decays at absolute time zero, SPEC 3, default) or "window"
+    nothing. ``clip``: "release" (clip decays at absolute time zero, method.md §3, default) or "window"
     (clip at the window start: independent of the time origin). ``timebase``: "absolute" (float32
     arithmetic on absolute times, as the release: bit-equal to it) or "relative" (float32 times
     relative to the window start: finer rounding); default "absolute" for clip="release" and

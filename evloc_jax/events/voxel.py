@@ -1,4 +1,4 @@
-"""Voxel grid (Zhu et al. 2019, SPEC 3): polarity spread over B time bins with linear weights."""
+"""Voxel grid (Zhu et al. 2019, method.md §3): polarity spread over B time bins with linear weights."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Pinhole camera (SPEC 0, 4, 7): intrinsics pytree, crop, mirror, projection, undistortion.
+"""Pinhole camera (method.md §0, 4, 7): intrinsics pytree, crop, mirror, projection, undistortion.
 
 Camera frame: x right, y down, z forward (metres). Pixel (u, v) = (column, row), in pixels.
 """
@@ -57,7 +57,7 @@ def crop(intr: Intrinsics, top, left) -> Intrinsics:
 
 def mirror(intr: Intrinsics, width) -> Intrinsics:
     """Intrinsics after a horizontal mirror of a ``width``-pixel image (points get x -> -x):
-    cx -> W - cx (SPEC 7, the release's convention)."""
+    cx -> W - cx (method.md §7, the release's convention)."""
     return Intrinsics(intr.fx, intr.fy, width - intr.cx, intr.cy)
 
 

@@ -1,4 +1,4 @@
-"""Sparse depth map from LiDAR points: z-buffer and screen-space occlusion filter (SPEC 4).
+"""Sparse depth map from LiDAR points: z-buffer and screen-space occlusion filter (method.md §4).
 
 All functions are jitted jnp, one sample at a time, and vmap over a batch (points, valid and the
 intrinsics' fields batched; height and width static). Depths are z in metres; 0 marks an empty
@@ -47,7 +47,7 @@ def _check_size(height, width) -> None:
 
 
 def pixel_indices(points, valid, intr: Intrinsics, height: int, width: int):
-    """Integer pixels of points ``(N, 3)`` under SPEC 4's rules (jnp, traceable).
+    """Integer pixels of points ``(N, 3)`` under method.md §4's rules (jnp, traceable).
 
     Returns (flat ``(N,)`` int32 = row * W + col, or H*W for a point out of view; inside ``(N,)``
     bool: valid, z > 0, 0.1 <= u < W, 0.1 <= v < H; z ``(N,)``; uv ``(N, 2)`` float pixels).
@@ -96,7 +96,7 @@ def depth_map(points, valid, intr: Intrinsics, height: int, width: int):
 
 @partial(jax.jit, static_argnames=("kernel",))
 def _occluded(depth, intr, kernel, threshold):
-    """Occlusion mask ``(H, W)`` bool of SPEC 4 (see ``occlusion_filter``).
+    """Occlusion mask ``(H, W)`` bool of method.md §4 (see ``occlusion_filter``).
 
     Each neighbour offset reads one shifted depth map only. With the centre ray r = (xc, yc, 1)
     (xc = (u - cx) / fx, yc = (v - cy) / fy, rho = |r|), the centre point is P = d r and the
@@ -125,7 +125,7 @@ def _occluded(depth, intr, kernel, threshold):
     zp = jnp.pad(d, k)  # depth 0 (empty) outside the image
 
     def row_step(step, smax):
-        # Quadrants (SPEC 4, sharing the centre row/column): 0 = up-left, 1 = down-left,
+        # Quadrants (method.md §4, sharing the centre row/column): 0 = up-left, 1 = down-left,
         # 2 = up-right, 3 = down-right; i = |dy| in 0..k.
         q, i = step // (k + 1), step % (k + 1)
         sy = jnp.where(q % 2 == 0, -1, 1)
@@ -169,7 +169,7 @@ def _check_filter_args(depth, kernel, threshold):
 
 
 def occlusion_filter(depth, intr: Intrinsics, *, kernel: int = 5, threshold: float = 3.0):
-    """Screen-space visibility filter (SPEC 4, after Pintus et al. 2011).
+    """Screen-space visibility filter (method.md §4, after Pintus et al. 2011).
 
     ``depth (H, W)`` metres (0 = empty) -> filtered depth ``(H, W)`` float32, occluded pixels set
     to 0. For each non-empty pixel, its point P and the non-empty points of the (2k+1)^2

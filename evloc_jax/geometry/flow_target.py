@@ -1,4 +1,4 @@
-"""Ground-truth event-depth flow between the initial and the true pose (SPEC 5, 6).
+"""Ground-truth event-depth flow between the initial and the true pose (method.md §5, 6).
 
 The local map is given in the true camera frame; the initial camera sees ``X_init = S^-1 X_true``.
 Both views are z-buffered and occlusion-filtered (``visible_depth_map``); a point that wins its
@@ -84,7 +84,7 @@ def _target_flow(points_true, valid, S, intr, height, width, kernel, threshold, 
         row_t = jnp.where(inside_t, row_t, uv_t[:, 1])
     rows = jnp.arange(height, dtype=jnp.int32)[:, None]
     cols = jnp.arange(width, dtype=jnp.int32)[None, :]
-    # Integer pixels of SPEC 4: the initial pixel is where the point sits in depth_init.
+    # Integer pixels of method.md §4: the initial pixel is where the point sits in depth_init.
     du = (col_t[idx] - cols).astype(jnp.float32)
     dv = (row_t[idx] - rows).astype(jnp.float32)
     return _finish(jnp.stack([du, dv], axis=-1), keep, depth_i, max_flow)
@@ -124,17 +124,17 @@ def _check(points_true, valid, S, intr, height, width, kernel, max_flow):
 def target_flow(points_true, valid, S, intr: Intrinsics, height: int, width: int, *,
                 kernel: int = 5, threshold: float = 3.0, max_flow: float = 400.0,
                 out_of_view: bool = False) -> FlowTarget:
-    """Ground-truth flow (SPEC 6) with the integer pixels of SPEC 4.
+    """Ground-truth flow (method.md §6) with the integer pixels of method.md §4.
 
     points_true ``(N, 3)`` metres in the true camera frame, valid ``(N,)`` bool, S ``(4, 4)`` the
     perturbation (initial camera sees ``S^-1 X``). flow[v, u] = (u_true - u, v_true - v) for each
     initial-pose pixel (u, v) holding a point visible in both views; mask = flow != 0 (either
     component) and |flow| < max_flow. An empty view gives zero flow and an empty mask.
 
-    ``out_of_view`` (an extension; False = SPEC 6): a point of the initial view that is in front
+    ``out_of_view`` (an extension; False = method.md §6): a point of the initial view that is in front
     of the true camera but projects outside its image keeps its flow too, with u_true, v_true the
     floor of its projection, as RAFT's training flows keep the pixels that leave the frame.
-    SPEC 6 drops them, and since only the flows that stay inside are kept near a border, the
+    method.md §6 drops them, and since only the flows that stay inside are kept near a border, the
     supervised flows there point inwards on average (docs/results.md, eleventh session).
     """
     _check(points_true, valid, S, intr, height, width, kernel, max_flow)

@@ -1,4 +1,4 @@
-"""Rotations and rigid transforms (SPEC 0 and 5), pure jnp, broadcasting over leading axes.
+"""Rotations and rigid transforms (method.md §0 and 5), pure jnp, broadcasting over leading axes.
 
 Conventions: metres and radians; Euler angles are ``(rx, ry, rz)`` with ``R = Rz @ Ry @ Rx``
 ("Euler XYZ"); quaternions are ``(w, x, y, z)``; a transform ``T_a_b`` is a ``(..., 4, 4)`` matrix
@@ -210,7 +210,7 @@ def transform_to_params(T):
 
 # ----------------------------------------------------------------------------- perturbations
 def sample_perturbation(key, max_rot: float, max_trans: float, max_z: float = 0.1):
-    """Random initial-pose perturbation S ``(4, 4)`` float32 (SPEC 5).
+    """Random initial-pose perturbation S ``(4, 4)`` float32 (method.md §5).
 
     rx, ry, rz ~ U(-max_rot, max_rot) (radians), tx, ty ~ U(-max_trans, max_trans) and
     tz ~ U(-min(max_trans, max_z), +) (metres); S = Trans(t) @ Rz Ry Rx. The initial camera sees

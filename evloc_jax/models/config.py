@@ -1,4 +1,4 @@
-"""RAFTConfig: the static (hashable) configuration of EventDepthRAFT (SPEC 8)."""
+"""RAFTConfig: the static (hashable) configuration of EventDepthRAFT (method.md §8)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ class RAFTConfig:
     corr_levels, corr_radius: correlation pyramid levels (4) and lookup radius (4).
     iters: default number of refinement iterations when ``iters`` is not passed (12 = training).
     dropout: Dropout2d rate on the encoder outputs in training (release default 0).
-    oam: add the offset alleviation module (auxiliary pose head, SPEC 8).
+    oam: add the offset alleviation module (auxiliary pose head, method.md §8).
     image_size: (H, W) input size in pixels; fixes the OAM's first FC input size (only used when
         ``oam`` is on; 600 x 960 gives 19*30*19*30).
     oam_dropout: dropout on the OAM's flattened correlation in training (0.1).

@@ -1,4 +1,4 @@
-"""All-pairs correlation pyramid and its windowed lookup (RAFT, SPEC 8).
+"""All-pairs correlation pyramid and its windowed lookup (RAFT, method.md §8).
 
 Shapes: features (B, h, w, C) at 1/8 resolution; the volume (B, h, w, h2, w2) holds, for every
 pixel of the first image (depth), its dot products with every pixel of the second (events),

@@ -1,4 +1,4 @@
-"""RAFT's basic encoder (SPEC 8), used as the two feature encoders and the context encoder.
+"""RAFT's basic encoder (method.md §8), used as the two feature encoders and the context encoder.
 
 Layout, input (B, H, W, Cin) -> output (B, H/8, W/8, out_dim):
 conv 7x7 s2 -> 64, norm, ReLU; residual blocks 64, 64; 96 (s2), 96; 128 (s2), 128; conv 1x1

@@ -1,4 +1,4 @@
-"""Offset alleviation module (OAM, SPEC 8): an auxiliary pose head on top of RAFT.
+"""Offset alleviation module (OAM, method.md §8): an auxiliary pose head on top of RAFT.
 
 After each iteration the depth features are warped by the current 1/8 flow; the warped depth
 features (branch a) and the event features (branch b) each go through conv 3x3 s2 (pad 1) -> 512,

@@ -1,4 +1,4 @@
-"""EventDepthRAFT: RAFT with a depth encoder and an event encoder, plus the optional OAM (SPEC 8).
+"""EventDepthRAFT: RAFT with a depth encoder and an event encoder, plus the optional OAM (method.md §8).
 
 Flow is from the depth image towards the event image: the depth pixel (u, v) is seen at
 (u, v) + flow in the event frame. The refinement iterations run as one ``nn.scan`` over

@@ -1,4 +1,4 @@
-"""RAFT's basic update block (SPEC 8): motion encoder, separable ConvGRU, flow and mask heads.
+"""RAFT's basic update block (method.md §8): motion encoder, separable ConvGRU, flow and mask heads.
 
 All tensors are at 1/8 resolution, NHWC: net (B, h, w, hidden) GRU state, inp (B, h, w, context)
 context features, corr (B, h, w, levels*(2r+1)^2) correlation lookup, flow (B, h, w, 2) pixels.

@@ -1,4 +1,4 @@
-"""RAFT's convex upsampling by 8 (SPEC 8).
+"""RAFT's convex upsampling by 8 (method.md §8).
 
 Every full-resolution pixel (8 y + i, 8 x + j) is a convex combination (softmax over 9 weights) of
 8 x the coarse flow at the 3x3 neighbours of (y, x) (zero padded). Mask channel ``k * 64 + i * 8

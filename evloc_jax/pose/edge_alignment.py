@@ -3,10 +3,10 @@
     options = EdgeAlignment()            # or options_from_config(cfg.eval, cfg.data)
     S_refined, used = refine_poses(S_est, maps_init, event_frames, intrinsics, options)
 
-Not in SPEC or the paper: a classical refinement after PnP (docs/evaluation.md). Events fire
+Not part of the method (docs/method.md) or the paper: a classical refinement after PnP (docs/evaluation.md). Events fire
 where the image brightness changes, which in a scene of plain faces is where faces meet or
 occlude; those places are the map's edges, the points of high surface variation
-(``geometry.surface``). Starting from an estimate ``S`` (initial camera -> true camera, SPEC 5),
+(``geometry.surface``). Starting from an estimate ``S`` (initial camera -> true camera, method.md §5),
 it minimises over S the robust sum, over the map's edge points visible from S, of the distance
 from each projected point to the nearest event pixel:
 
@@ -16,7 +16,7 @@ with Levenberg-Marquardt steps (reweighted Gauss-Newton, a step kept only when i
 cost) on a left twist, ``S <- exp(xi) S``. The Tukey biweight drops points farther than ``tau``
 px from any event (edges that fire none, or that are still far off); ``tau`` shrinks stage by
 stage (``px``), and at the start of each stage the visible edge points are
-chosen again from the occlusion-filtered depth map at the current estimate (SPEC 4: the z-buffer
+chosen again from the occlusion-filtered depth map at the current estimate (method.md §4: the z-buffer
 winners that survive the filter). It only polishes: from the initial pose (±5°, ±0.5 m) it has
 no basin to fall into; from the network's PnP estimate it has (docs/results.md).
 
@@ -46,7 +46,7 @@ class EdgeAlignment:
     an edge (``geometry.surface``); cell: its voxel edge, m (the defaults are those of
     ``eval.edge_*``, chosen on synth_val_0); damping: the initial Levenberg-Marquardt damping of
     each stage, as a share of the mean diagonal of the normal matrix; min_points: a step moves
-    only with at least this many edge points inside the cut-off; kernel / threshold: SPEC 4's
+    only with at least this many edge points inside the cut-off; kernel / threshold: method.md §4's
     occlusion filter, which decides what is visible."""
 
     px: tuple = (8.0, 6.0, 4.0, 3.0)
@@ -214,7 +214,7 @@ _variation_batch = jax.jit(jax.vmap(surface_variation, in_axes=(0, 0, None)))
 
 
 def options_from_config(eval_cfg, data_cfg) -> EdgeAlignment:
-    """``EdgeAlignment`` from ``eval.edge_align_*`` and the data's occlusion filter (SPEC 4)."""
+    """``EdgeAlignment`` from ``eval.edge_align_*`` and the data's occlusion filter (method.md §4)."""
     return EdgeAlignment(px=tuple(eval_cfg.edge_align_px), steps=int(eval_cfg.edge_align_steps),
                          variation=float(eval_cfg.edge_variation), cell=float(eval_cfg.edge_cell),
                          kernel=int(data_cfg.occlusion_kernel),

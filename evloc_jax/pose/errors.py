@@ -1,6 +1,6 @@
-"""Pose errors of SPEC 11: translation in cm and rotation angle in degrees.
+"""Pose errors of method.md §11: translation in cm and rotation angle in degrees.
 
-``S`` is the perturbation of SPEC 5 (maps initial-camera points into the true camera); the PnP
+``S`` is the perturbation of method.md §5 (maps initial-camera points into the true camera); the PnP
 estimate ``S_est`` estimates it. Two metrics:
 
 - ``"exact"`` (default): E = S_est^-1 @ S_true; error = (|t_E| * 100, angle(R_E) in degrees).

@@ -1,4 +1,4 @@
-"""Evaluation over a test split (SPEC 10, 11): network flow -> PnP -> pose errors, EPE, F1.
+"""Evaluation over a test split (method.md §10, 11): network flow -> PnP -> pose errors, EPE, F1.
 
     from evloc_jax.pose.evaluate import evaluate, model_predictor
     from evloc_jax.pose.weights import load_model
@@ -22,12 +22,12 @@ outlier (PnP failure) keeps the initial pose: its refined error is its initial e
 no map point inside the crop (``view_ok`` False) is not refined and not in the statistics; it is
 counted (``empty_views``) and listed in the CSV. Output files are described in ``report``.
 
-``eval.passes`` > 1 (an extension; SPEC 10 and the paper are one pass): the map is projected again
+``eval.passes`` > 1 (an extension; method.md §10 and the paper are one pass): the map is projected again
 at each successful estimate, the flow predicted again against the same event frame and PnP solved
 again, the estimates composed (``_more_passes``). Outliers are the first pass's failures; EPE and
 F1 are the first pass's.
 
-``eval.edge_align`` (an extension, not in SPEC or the paper): after the passes, every successful
+``eval.edge_align`` (an extension, not in the method of docs/method.md nor in the paper): after the passes, every successful
 estimate is refined by aligning the map's edges with the event pixels (``edge_alignment``,
 ``_edge_align``). The ``ref_*`` columns are then the aligned errors, ``pnp_*`` the errors before
 the alignment (equal to ``ref_*`` without it), ``edge_points`` the edge points in its last step;
@@ -162,7 +162,7 @@ def evaluate(cfg, predict: Callable[[dict], np.ndarray], *, metric: str | None =
         out_dir: write ``samples.csv``, ``summary.json``, ``errors.png`` and ``overlays/*.png``
             there (None: nothing is written).
         overlays: number of samples (evenly spread over the test set) drawn as overlays.
-        pnp_options: PoseLib options (default: SPEC 10 with ``eval.max_reproj_error``).
+        pnp_options: PoseLib options (default: method.md §10 with ``eval.max_reproj_error``).
         source: a ``SampleSource`` to use instead of ``SampleSource(cfg.data, "test")``.
         title: first line of the printed table.
     Returns:
@@ -442,7 +442,7 @@ def refined_and_true_depth(points_true, S_true, S_est, intrinsics, height: int, 
                            data_cfg) -> tuple[np.ndarray, np.ndarray]:
     """Filtered depth maps (H, W) metres of the local map seen from the refined and the true pose.
 
-    The initial camera sees ``X_init = S^-1 X_true`` (SPEC 5) and ``S_est`` maps initial-camera
+    The initial camera sees ``X_init = S^-1 X_true`` (method.md §5) and ``S_est`` maps initial-camera
     points into the estimated true camera, so the refined camera sees ``S_est S^-1 X_true``;
     with ``S_est = S`` that is the true view. ``intrinsics`` are the crop's [fx, fy, cx, cy].
     """

@@ -1,7 +1,7 @@
 """``evloc evaluate --config F --ckpt C [--metric exact|reference] [--out DIR] [--limit N]``.
 
 Runs the network over the test split of the config, solves PnP per sample and prints the table
-of SPEC 11; writes ``samples.csv``, ``summary.json``, ``errors.png`` and ``overlays/*.png`` to
+of method.md §11; writes ``samples.csv``, ``summary.json``, ``errors.png`` and ``overlays/*.png`` to
 ``--out`` (default ``eval.out_dir``).
 """
 
@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", required=True,
                         help="training run folder / its checkpoints folder (orbax), or a release .pth")
     parser.add_argument("--metric", choices=("exact", "reference"), default=None,
-                        help="pose error metric (default: eval.metric of the config; SPEC 11)")
+                        help="pose error metric (default: eval.metric of the config; method.md §11)")
     parser.add_argument("--out", default=None, help="output folder (default: eval.out_dir)")
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
     parser.add_argument("--iters", type=int, default=None, help="RAFT iterations (default: eval.iters)")

@@ -1,8 +1,8 @@
-"""Localise one event window: network flow on the device, PnP on the host (SPEC 8, 10).
+"""Localise one event window: network flow on the device, PnP on the host (method.md §8, 10).
 
 ``localize`` runs the event-depth RAFT on one (event frame, depth input) pair, takes the flow of
 the last iteration, turns the depth input back into metres and solves PnP. The pose it returns
-estimates S (SPEC 5): it maps initial-camera points into the true camera, so the corrected camera
+estimates S (method.md §5): it maps initial-camera points into the true camera, so the corrected camera
 pose is ``T_world_init @ inv(S)`` for an initial pose ``T_world_init`` (camera to world).
 """
 
@@ -71,7 +71,7 @@ def predict_flow_confidence(model, variables, depth_input, event_frame, *,
 
 def predict_flow_keep(model, variables, depth_input, event_frame, *, iters: int = 24,
                       confident_share: float = 1.0) -> tuple[np.ndarray, np.ndarray | None]:
-    """The flow (B, H, W, 2) px and the depth pixels PnP may use: None (all of them, SPEC 10)
+    """The flow (B, H, W, 2) px and the depth pixels PnP may use: None (all of them, method.md §10)
     when ``confident_share`` is 1, else (B, H, W) bool, that share of each sample's depth pixels
     that the confidence head trusts most (``models.confidence.top_share``)."""
     if confident_share == 1.0:
@@ -93,7 +93,7 @@ def _check_inputs(event_frame: np.ndarray, depth_input: np.ndarray) -> np.ndarra
             f"frame, got shape {depth_input.shape}"
         )
     if not np.all(np.isfinite(event_frame)) or event_frame.min() < 0 or event_frame.max() > 1:
-        raise ValueError("event_frame must be finite and normalised to [0, 1] (SPEC 3: clip at 0, divide by max)")
+        raise ValueError("event_frame must be finite and normalised to [0, 1] (method.md §3: clip at 0, divide by max)")
     if not np.all(np.isfinite(depth_input)) or depth_input.min() < 0:
         raise ValueError("depth_input must be finite and >= 0 (depth in metres / max_depth, 0 = empty)")
     return depth_input
@@ -109,9 +109,9 @@ def localize(event_frame, depth_input, intrinsics, model, variables, *, iters: i
         depth_input: (H, W, 1) or (H, W) initial-pose depth map divided by ``max_depth``, 0 = empty.
         intrinsics: crop-adjusted [fx, fy, cx, cy] of the (H, W) image (or an ``Intrinsics``).
         model, variables: EventDepthRAFT (or any module with its ``apply`` contract) and its variables.
-        iters: RAFT iterations (24 at test, SPEC 8); max_depth: metres the depth input was divided by.
-        pnp_options: PoseLib options (SPEC 10 defaults).
-        confident_share: 1 = PnP on every depth pixel (SPEC 10); < 1 (a model with the confidence
+        iters: RAFT iterations (24 at test, method.md §8); max_depth: metres the depth input was divided by.
+        pnp_options: PoseLib options (method.md §10 defaults).
+        confident_share: 1 = PnP on every depth pixel (method.md §10); < 1 (a model with the confidence
             head, ``eval.confident_share``): on that share of them, the most confident.
     Returns:
         pose: (4, 4) float64 estimate of S (initial camera -> true camera); the identity on failure.

@@ -13,7 +13,7 @@ the world frame. Intrinsics: --intrinsics fx,fy,cx,cy of the full image (--size 
 without height/width). The map's depth image and the event frame are cropped (centred) to
 --crop H,W (default: eval.crop of the config, else data.crop).
 
-Output: the estimate S (initial camera -> refined camera, SPEC 5), the refined camera pose
+Output: the estimate S (initial camera -> refined camera, method.md §5), the refined camera pose
 (``T_world_cam @ inv(S)`` with --pose, else ``inv(S)`` in initial-camera coordinates), PnP
 success and counts; printed and written as JSON to --out. With ``eval.edge_align`` (the shipped
 demo config has it) a successful PnP estimate is then refined by aligning the map's edges with

@@ -1,12 +1,12 @@
-"""Pose from flow: event-depth flow -> 2D-3D correspondences -> PoseLib PnP (SPEC section 10).
+"""Pose from flow: event-depth flow -> 2D-3D correspondences -> PoseLib PnP (method.md §10).
 
-Runs on the host (numpy + PoseLib). Conventions (SPEC 0): pixels (u, v) = (column, row), metres,
+Runs on the host (numpy + PoseLib). Conventions (method.md §0): pixels (u, v) = (column, row), metres,
 camera x right, y down, z forward.
 
 The initial-pose depth map gives, for every non-empty pixel (u, v), a 3D point in the initial
 camera frame (back-projection of (u, v, depth)); the flow moves that pixel to its match in the
 event image, which sees the scene from the true pose. PnP on these pairs gives the rigid motion
-``S`` with ``x_true = R X_init + t``: the perturbation of SPEC 5 that the method must recover.
+``S`` with ``x_true = R X_init + t``: the perturbation of method.md §5 that the method must recover.
 
 Integer matches (as the release): the match is ``trunc(u + du), trunc(v + dv)``, the float sum
 computed exactly (float64) and truncated towards zero, so a sum in (-1, 0) becomes 0 and stays
@@ -35,7 +35,7 @@ CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 
 @dataclasses.dataclass(frozen=True)
 class PnPOptions:
-    """Options of the PnP solve. Defaults: SPEC 10 (12 px, Huber with scale 1, fixed seed).
+    """Options of the PnP solve. Defaults: method.md §10 (12 px, Huber with scale 1, fixed seed).
 
     RANSAC: ``max_reproj_error`` (pixels), ``seed``, ``max_iterations``, ``min_iterations``,
     ``success_prob``. Final refinement (bundle adjustment on the inliers): ``loss`` (one of
@@ -128,7 +128,7 @@ class PnPResult(NamedTuple):
         correction, the initial pose stands.
     success: False when there were fewer than ``min_matches`` correspondences, the solver raised,
         returned a non-finite pose, or kept fewer than ``min_matches`` inliers (an outlier of
-        SPEC 10).
+        method.md §10).
     num_matches: correspondences handed to the solver (after dropping and de-duplication).
     num_inliers: RANSAC inliers reported by PoseLib (0 on failure before the solve).
     """
@@ -163,7 +163,7 @@ def _check_pair(flow: np.ndarray, depth: np.ndarray) -> None:
 
 
 def correspondences(flow, depth, intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """2D-3D correspondences from a flow field and the initial-pose depth map (SPEC 10).
+    """2D-3D correspondences from a flow field and the initial-pose depth map (method.md §10).
 
     Args:
         flow: (H, W, 2) [du, dv] pixels, from the depth image towards the event image.
@@ -241,7 +241,7 @@ def estimate_pose(points2d, points3d, intrinsics, width: int, height: int, *,
         return _failure(m)
     try:
         pose, info = poselib.estimate_absolute_pose(points2d, points3d, camera, ransac, bundle)
-    except (RuntimeError, ValueError):  # solver failure is an outlier of SPEC 10
+    except (RuntimeError, ValueError):  # solver failure is an outlier of method.md §10
         return _failure(m)
     inliers = int(info.get("num_inliers", 0))
     T = np.eye(4)
@@ -259,7 +259,7 @@ def solve_pnp(flow, depth, intrinsics, *, options: PnPOptions = PnPOptions()) ->
         flow: (H, W, 2) pixels; depth: (H, W) metres (initial pose, 0 = empty);
         intrinsics: crop-adjusted [fx, fy, cx, cy] of the (H, W) image.
     Returns:
-        PnPResult; ``pose`` estimates S (SPEC 5), identity with ``success=False`` for an outlier.
+        PnPResult; ``pose`` estimates S (method.md §5), identity with ``success=False`` for an outlier.
     """
     points2d, points3d = correspondences(flow, depth, intrinsics)
     height, width = np.shape(depth)

@@ -1,4 +1,4 @@
-"""The evaluation report: summary statistics, the SPEC 11 table, the per-sample CSV and the JSON.
+"""The evaluation report: summary statistics, the method.md §11 table, the per-sample CSV and the JSON.
 
 Statistics are over the evaluated samples (``view_ok``: the initial view has map points in the
 crop). An outlier (PnP failure) keeps its initial pose, so its refined error equals its initial
@@ -71,11 +71,11 @@ def _fmt(v, width: int = 8, digits: int = 2) -> str:
 
 
 def format_table(summary: dict, title: str = "") -> str:
-    """The SPEC 11 table: mean / median translation (cm) and rotation (deg), initial and refined,
+    """The method.md §11 table: mean / median translation (cm) and rotation (deg), initial and refined,
     outliers, EPE, F1; plus the refined figures over the PnP successes only."""
     rows = [("initial", summary["initial"])]
     if "pnp" in summary:
-        rows.append(("PnP (SPEC 10)", summary["pnp"]))
+        rows.append(("PnP alone", summary["pnp"]))
     rows += [("refined" + (", edge-aligned" if "pnp" in summary else ""), summary["refined"]),
              ("refined, successes only", summary["successes_only"]["refined"])]
     lines = [title] if title else []

@@ -1,4 +1,4 @@
-"""Sequence loss and flow metrics (SPEC 9).
+"""Sequence loss and flow metrics (method.md §9).
 
     loss = sum_i gamma^(n-i-1) * sum_valid |pred_i - target|_2 / (n_valid + 1e-5)
 

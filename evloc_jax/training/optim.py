@@ -1,4 +1,4 @@
-"""The optax chain (SPEC 9): global-norm clipping, AdamW, one-cycle or constant learning rate.
+"""The optax chain (method.md §9): global-norm clipping, AdamW, one-cycle or constant learning rate.
 
 The one-cycle schedule follows PyTorch ``OneCycleLR(max_lr, total_steps, pct_start,
 anneal_strategy='linear', div_factor=25, final_div_factor=1e4)`` (the release's scheduler):

@@ -1,6 +1,6 @@
 """A loss on the pose that the flow implies (an extension, not in the paper or the release).
 
-The flow loss of SPEC 9 weighs every pixel's end-point error alike, but PnP does not: an error
+The flow loss of method.md §9 weighs every pixel's end-point error alike, but PnP does not: an error
 that looks like a rigid motion (a uniform shift, or a shift that grows with inverse depth) moves
 the pose, and on a narrow view a shortfall of inverse-depth parallax reads as rotation
 (docs/results.md, "Eighth session"). This loss measures the pose error a flow error causes, to

@@ -1,4 +1,4 @@
-"""Flow targets of a training step, with and without the OAM (SPEC 6, 8).
+"""Flow targets of a training step, with and without the OAM (method.md §6, 8).
 
 Without the OAM (or when the model returns no auxiliary transform) the target is the batch's
 ``flow``/``mask``. With the OAM, iteration i's target is recomputed with the true pose replaced by

@@ -1,4 +1,4 @@
-"""Deterministic writers for the M3ED layout (SPEC 13): HDF5 event streams, poses, binary PCD.
+"""Deterministic writers for the M3ED layout (method.md §13): HDF5 event streams, poses, binary PCD.
 
 Every dataset is created with fixed settings (lzf, fixed chunk sizes, ``track_times=False``) and
 the file with a fixed ``libver``, so the same content gives byte-identical files. Compressed
