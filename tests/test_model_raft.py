@@ -108,8 +108,10 @@ def test_remat_same_params_and_outputs_and_checkpoints_the_step(small):
             return jnp.mean(out.flow_up)
         return str(jax.make_jaxpr(jax.grad(loss))(v["params"]))
 
-    assert "checkpoint" in grad_jaxpr(remat) or "remat" in grad_jaxpr(remat)
-    assert "checkpoint" not in grad_jaxpr(plain) and "remat" not in grad_jaxpr(plain)
+    # both rematerialise (the encoders and the scan body keep only convolution outputs for the
+    # backward pass); remat=True keeps nothing of an iteration
+    assert "SaveOnlyTheseNames" in grad_jaxpr(plain) and "nothing_saveable" not in grad_jaxpr(plain)
+    assert "nothing_saveable" in grad_jaxpr(remat)
     a = jax.jit(lambda v: remat.apply(v, d, e, iters=3).flow_up)(v)
     np.testing.assert_allclose(a, small_forward(v, d, e).flow_up, rtol=1e-5, atol=1e-5)
 

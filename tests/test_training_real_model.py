@@ -19,7 +19,10 @@ def tiny_raft_config():
         "data": {"crop": [32, 48], "batch_size": 2},
         "model": {"feature_dim": 32, "hidden_dim": 16, "context_dim": 16, "corr_levels": 2,
                   "corr_radius": 2},
-        "train": {"lr": 2e-3, "iters": 3, "schedule": "constant", "weight_decay": 0.0},
+        # lr 1e-3: at 2e-3 the loss jumped between ~7 and ~23 over the first steps, so float
+        # rounding decided the outcome (seeds 0-3, eval EPE 1.0-2.1 px for the same network
+        # computed two ways); at 1e-3 it is 0.2-0.8 px for both
+        "train": {"lr": 1e-3, "iters": 3, "schedule": "constant", "weight_decay": 0.0},
         "eval": {"iters": 3},
     }, "<tiny RAFT test config>")
 

@@ -25,6 +25,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.ad_checkpoint import checkpoint_name
 
 EPS = 1e-5
 
@@ -54,41 +55,106 @@ def _conv(x: jax.Array, kernel: jax.Array, stride: int, padding: tuple[int, int]
                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def conv2d_same(x: jax.Array, kernel: jax.Array, padding: tuple[int, int]) -> jax.Array:
-    """Stride-1 convolution x (B, H, W, Cin), kernel (kh, kw, Cin, Cout) -> (B, H', W', Cout).
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv2d(x: jax.Array, kernel: jax.Array, stride: int, padding: tuple[int, int]) -> jax.Array:
+    """Convolution x (B, H, W, Cin), kernel (kh, kw, Cin, Cout) -> (B, H', W', Cout).
 
     The same values as ``lax.conv_general_dilated``; only the backward pass differs. Inside a
     ``lax.scan`` (RAFT's iterations) XLA's CPU backend runs the weight-gradient and input-gradient
     convolutions that autodiff emits ~20-70x slower than outside a loop (measured at 12 x 16 x 256
-    -> 192: 47 ms against 2 ms per call), which made a training step ~20x its forward pass. Here
-    the input gradient is a plain forward convolution with the flipped kernel and the kernel
-    gradient is one matrix product per kernel tap, both of which stay fast inside loops.
+    -> 192: 47 ms against 2 ms per call), which made a training step ~20x its forward pass; and
+    outside loops its weight gradient runs at ~14-35 GFLOP per CPU-second where the forward runs at
+    ~80. Here the input gradient of a stride-1 convolution is a plain forward convolution with the
+    flipped kernel (as fast as the forward; strided ones keep XLA's), and the kernel gradient is
+    formed by matrix products (``_kernel_grad``).
     """
-    return _conv(x, kernel, 1, padding)
+    return _conv(x, kernel, stride, padding)
 
 
-def _conv2d_same_fwd(x, kernel, padding):
-    return _conv(x, kernel, 1, padding), (x, kernel)
+def _conv2d_fwd(x, kernel, stride, padding):
+    return _conv(x, kernel, stride, padding), (x, kernel)
 
 
-def _conv2d_same_bwd(padding, res, g):
+def _conv2d_bwd(stride, padding, res, g):
     x, kernel = res
     kh, kw, _, _ = kernel.shape
     ph, pw = padding
-    ho, wo = g.shape[1], g.shape[2]
-    # dL/dx: correlate g with the spatially flipped kernel, in/out swapped (stride 1).
-    flipped = jnp.swapaxes(kernel[::-1, ::-1], 2, 3)
-    dx = _conv(g, flipped, 1, (kh - 1 - ph, kw - 1 - pw))
-    # dL/dW[i, j] = sum over (b, y, x) of x_pad[b, y + i, x + j, :] (outer) g[b, y, x, :].
-    xp = jnp.pad(x, ((0, 0), (ph, ph), (pw, pw), (0, 0)))
-    taps = [jnp.einsum("bhwc,bhwo->co", xp[:, i:i + ho, j:j + wo], g)
-            for i in range(kh) for j in range(kw)]
-    dw = jnp.stack(taps).reshape(kernel.shape)
+    if stride == 1:  # dL/dx: correlate g with the spatially flipped kernel, in/out swapped
+        flipped = jnp.swapaxes(kernel[::-1, ::-1], 2, 3)
+        dx = _conv(g, flipped, 1, (kh - 1 - ph, kw - 1 - pw))
+    else:
+        dx = jax.vjp(lambda v: _conv(v, kernel, stride, padding), x)[1](g)[0]
+    dw = _kernel_grad(x, g, kernel.shape, stride, padding)
     return dx.astype(x.dtype), dw.astype(kernel.dtype)
 
 
-conv2d_same.defvjp(_conv2d_same_fwd, _conv2d_same_bwd)
+conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+
+
+def conv2d_same(x: jax.Array, kernel: jax.Array, padding: tuple[int, int]) -> jax.Array:
+    """Stride-1 ``conv2d``: x (B, H, W, Cin), kernel (kh, kw, Cin, Cout) -> (B, H', W', Cout)."""
+    return conv2d(x, kernel, 1, tuple(padding))
+
+
+_CHUNK_PIXELS = 2048  # kernel gradients over more output pixels than this are formed by blocks
+
+
+def _kernel_grad(x, g, kshape, stride, padding):
+    """dL/dW[i, j] = sum over (b, y, x) of x_pad[b, s y + i, s x + j, :] (outer) g[b, y, x, :].
+
+    Every product is formed as g^T P, (Cout, taps * Cin), then transposed: XLA:CPU runs that
+    orientation markedly faster than P^T g (both operands are pixel-major). Up to
+    ``_CHUNK_PIXELS`` output pixels: one product per tap (P = the shifted input). Beyond (the
+    encoders at 1/2 and 1/4 resolution, or 600 x 960 inputs): a ``lax.scan`` over blocks of rows
+    of one sample, each block's shifted inputs stacked (im2col, P of the block) and multiplied in
+    cache, the products summed; ~45-60 GFLOP per CPU-second where one product per tap over all
+    pixels runs at ~20-30 and XLA's own weight gradient at ~14-35 (docs/models.md, "Speed"), and
+    the stacked inputs of one block at a time take little memory."""
+    kh, kw, cin, cout = kshape
+    ph, pw = padding
+    b, ho, wo, _ = g.shape
+    s = stride
+    if kh == kw == 1 and ph == pw == 0 and s == 1:
+        return jnp.einsum("bhwo,bhwc->oc", g, x).T.reshape(kshape)
+    xp = jnp.pad(x, ((0, 0), (ph, ph), (pw, pw), (0, 0)))
+
+    def taps(v, rows):  # v (..., rows_in, cols_in, cin) -> the kh * kw shifted, strided views
+        return [v[..., i:i + s * (rows - 1) + 1:s, j:j + s * (wo - 1) + 1:s, :]
+                for i in range(kh) for j in range(kw)]
+
+    if b * ho * wo <= _CHUNK_PIXELS:
+        dw = jnp.stack([jnp.einsum("bhwo,bhwc->oc", g, t) for t in taps(xp, ho)])  # (taps, O, C)
+        return jnp.swapaxes(dw, 1, 2).reshape(kshape)
+    rows = max(1, min(ho, _CHUNK_PIXELS // wo))
+    blocks = -(-ho // rows)
+    extra = blocks * rows - ho  # zero rows of g (and of x) pad the last block
+    g = jnp.pad(g, ((0, 0), (0, extra), (0, 0), (0, 0)))
+    rows_in = s * (rows - 1) + kh
+    need = s * (blocks * rows - 1) + kh
+    xp = jnp.pad(xp, ((0, 0), (0, max(0, need - xp.shape[1])), (0, 0), (0, 0)))
+
+    def block(acc, k):
+        n, r = k // blocks, (k % blocks) * rows
+        xs = lax.dynamic_slice(xp, (n, s * r, 0, 0), (1, rows_in, xp.shape[2], cin))[0]
+        gs = lax.dynamic_slice(g, (n, r, 0, 0), (1, rows, wo, cout))[0].reshape(-1, cout)
+        patches = jnp.concatenate(taps(xs, rows), axis=-1).reshape(-1, kh * kw * cin)
+        return acc + gs.T @ patches, None
+
+    acc, _ = lax.scan(block, jnp.zeros((cout, kh * kw * cin), g.dtype), jnp.arange(b * blocks))
+    return acc.T.reshape(kshape)
+
+
+CONV_OUT = "evloc_conv"  # checkpoint name of every Conv2d output (remat policies save these)
+
+
+def _conv_init(features: int, kh: int, kw: int, cin: int, weight_init: str):
+    if weight_init == "kaiming_out":
+        kinit = _normal(math.sqrt(2.0 / (features * kh * kw)))
+    elif weight_init == "torch":
+        kinit = _uniform(1.0 / math.sqrt(cin * kh * kw))
+    else:
+        raise ValueError(f"Conv2d init must be 'torch' or 'kaiming_out', got {weight_init!r}")
+    return kinit, _uniform(1.0 / math.sqrt(cin * kh * kw))
 
 
 class Conv2d(nn.Module):
@@ -99,27 +165,39 @@ class Conv2d(nn.Module):
     stride: int = 1
     padding: int | Sequence[int] = 0
     weight_init: str = "torch"  # "torch" | "kaiming_out"
+    custom_grad: bool = True  # the backward of ``conv2d`` (False: XLA's own)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kh, kw = _pair(self.kernel_size)
         ph, pw = _pair(self.padding)
         cin = x.shape[-1]
-        fan_in = cin * kh * kw
-        bound = 1.0 / math.sqrt(fan_in)
-        if self.weight_init == "kaiming_out":
-            kinit = _normal(math.sqrt(2.0 / (self.features * kh * kw)))
-        elif self.weight_init == "torch":
-            kinit = _uniform(bound)
-        else:
-            raise ValueError(f"Conv2d init must be 'torch' or 'kaiming_out', got {self.weight_init!r}")
+        kinit, binit = _conv_init(self.features, kh, kw, cin, self.weight_init)
         kernel = self.param("kernel", kinit, (kh, kw, cin, self.features))
-        bias = self.param("bias", _uniform(bound), (self.features,))
-        if self.stride == 1:
-            y = conv2d_same(x, kernel, (ph, pw))
+        bias = self.param("bias", binit, (self.features,))
+        if self.custom_grad:
+            y = conv2d(x, kernel, self.stride, (ph, pw))
         else:
             y = _conv(x, kernel, self.stride, (ph, pw))
-        return y + bias
+        return checkpoint_name(y + bias, CONV_OUT)
+
+
+class ConvWeights(nn.Module):
+    """The parameters of a ``Conv2d`` (same names, shapes and initialisation) without applying it:
+    ``(kernel (kh, kw, in_features, features), bias (features,))``, for layers that combine
+    kernels (models/update.py)."""
+
+    features: int
+    in_features: int
+    kernel_size: int | Sequence[int] = 3
+    weight_init: str = "torch"
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        kh, kw = _pair(self.kernel_size)
+        kinit, binit = _conv_init(self.features, kh, kw, self.in_features, self.weight_init)
+        kernel = self.param("kernel", kinit, (kh, kw, self.in_features, self.features))
+        return kernel, self.param("bias", binit, (self.features,))
 
 
 class Linear(nn.Module):

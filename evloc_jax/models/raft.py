@@ -1,13 +1,20 @@
 """EventDepthRAFT: RAFT with a depth encoder and an event encoder, plus the optional OAM (method.md §8).
 
 Flow is from the depth image towards the event image: the depth pixel (u, v) is seen at
-(u, v) + flow in the event frame. The refinement iterations run as one ``nn.scan`` over
-``RefinementStep`` (parameters broadcast), so a forward compiles the update block once whatever
-the number of iterations.
+(u, v) + flow in the event frame. The refinement iterations run as one ``nn.scan`` (parameters
+broadcast) of ``_iterate`` over the ``UpdateBlock``, so a forward compiles the update block once
+whatever the number of iterations; the context's share of the GRU gates is computed once before
+it (models/update.py). ``RefinementStep`` is one iteration as a module of its own.
+
+Memory (training): the encoders and the scan body are rematerialised with a policy that keeps
+only the convolution outputs (``layers.CONV_OUT``) for the backward pass and recomputes the
+normalisations, activations and concatenations between them; ``RAFTConfig.remat`` keeps nothing
+of an iteration but its carry.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Optional
 
 import flax.linen as nn
@@ -16,8 +23,9 @@ import jax.numpy as jnp
 
 from evloc_jax.models.confidence import ConfidenceHead
 from evloc_jax.models.config import RAFTConfig
-from evloc_jax.models.corr import build_pyramid, correlation_volume, lookup
+from evloc_jax.models.corr import flat_pyramid, lookup
 from evloc_jax.models.encoders import BasicEncoder
+from evloc_jax.models.layers import CONV_OUT
 from evloc_jax.models.oam import OffsetHead, warp_features
 from evloc_jax.models.update import UpdateBlock
 from evloc_jax.models.upsample import convex_upsample
@@ -42,21 +50,42 @@ def coords_grid(b: int, h: int, w: int) -> jax.Array:
 
 
 class RefinementStep(UpdateBlock):
-    """One iteration, the body of the scan. carry (coords1, net); broadcast pyramid, inp, coords0.
-
-    Returns the new carry and (flow_up (B, H, W, 2), flow_low (B, h, w, 2)).
-    """
+    """One iteration as a module of its own (the network scans ``_iterate`` over its
+    ``UpdateBlock``, the same computation). carry (coords1, net); pyramid, inp (context
+    features), coords0. Returns the new carry and (flow_up (B, H, W, 2), flow_low (B, h, w, 2))."""
 
     corr_radius: int = 4
 
     def __call__(self, carry, pyramid, inp, coords0):
-        coords1, net = carry
-        coords1 = jax.lax.stop_gradient(coords1)  # detached at the start of each iteration
-        corr = lookup(pyramid, coords1, self.corr_radius)
-        net, mask, delta = self.update(net, inp, corr, coords1 - coords0)
-        coords1 = coords1 + delta  # F(t+1) = F(t) + Delta(t)
-        flow_low = coords1 - coords0
-        return (coords1, net), (convex_upsample(flow_low, mask), flow_low)
+        return _iterate(self, carry, pyramid, self.context(inp), coords0, radius=self.corr_radius)
+
+
+def _iterate(block, carry, pyramid, ctx, coords0, *, radius):
+    """The scan body: lookup at coords1, update, upsampling -> new carry, (flow_up, flow_low)."""
+    coords1, net = carry
+    coords1 = jax.lax.stop_gradient(coords1)  # detached at the start of each iteration
+    with jax.named_scope("corr_lookup"):
+        corr = lookup(pyramid, coords1, radius)
+    net, mask, delta = block.step(net, ctx, corr, coords1 - coords0)
+    coords1 = coords1 + delta  # F(t+1) = F(t) + Delta(t)
+    flow_low = coords1 - coords0
+    with jax.named_scope("upsample"):
+        flow_up = convex_upsample(flow_low, mask)
+    return (coords1, net), (flow_up, flow_low)
+
+
+# What the scan body keeps for the backward pass when RAFTConfig.remat is off: "convs" (the
+# convolution outputs), "all" (everything, no rematerialisation) or "nothing"; a private switch
+# for experiments/bench_model.py's comparisons (docs/models.md, "Speed").
+_SCAN_SAVES = "convs"
+
+
+def _save_conv_outputs(remat: bool):
+    """The rematerialisation policy: save convolution outputs, or (``remat``) nothing."""
+    mode = "nothing" if remat else _SCAN_SAVES
+    return {"convs": jax.checkpoint_policies.save_only_these_names(CONV_OUT),
+            "all": jax.checkpoint_policies.everything_saveable,
+            "nothing": jax.checkpoint_policies.nothing_saveable}[mode]
 
 
 class EventDepthRAFT(nn.Module):
@@ -103,23 +132,27 @@ class EventDepthRAFT(nn.Module):
         events = 2.0 * events.astype(jnp.float32) - 1.0
 
         widths = cfg.encoder_widths
-        fmap1 = BasicEncoder(cfg.feature_dim, "instance", cfg.dropout, widths, name="fnet_lidar")(depth, train)
-        fmap2 = BasicEncoder(cfg.feature_dim, "instance", cfg.dropout, widths, name="fnet_event")(events, train)
-        pyramid = build_pyramid(correlation_volume(fmap1, fmap2), cfg.corr_levels)
+        policy = jax.checkpoint_policies.save_only_these_names(CONV_OUT)
+        encoder = nn.remat(BasicEncoder, static_argnums=(2,), policy=policy)
+        fmap1 = encoder(cfg.feature_dim, "instance", cfg.dropout, widths, name="fnet_lidar")(depth, train)
+        fmap2 = encoder(cfg.feature_dim, "instance", cfg.dropout, widths, name="fnet_event")(events, train)
+        with jax.named_scope("corr_volume"):
+            pyramid = flat_pyramid(fmap1, fmap2, cfg.corr_levels)
 
-        ctx = BasicEncoder(cfg.hidden_dim + cfg.context_dim, cfg.context_norm, cfg.dropout, widths,
-                           name="cnet")(depth, train)
+        ctx = encoder(cfg.hidden_dim + cfg.context_dim, cfg.context_norm, cfg.dropout, widths,
+                      name="cnet")(depth, train)
         net = jnp.tanh(ctx[..., : cfg.hidden_dim])
         inp = nn.relu(ctx[..., cfg.hidden_dim:])
 
         b, h, w, _ = fmap1.shape
         coords0 = coords_grid(b, h, w)
-        step = nn.remat(RefinementStep, prevent_cse=False) if cfg.remat else RefinementStep
-        scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False},
+        block = UpdateBlock(cfg.hidden_dim, cfg.context_dim, name="update_block")
+        gru_ctx = block.context(inp)  # the context's share of the GRU gates, once
+        body = functools.partial(_iterate, radius=cfg.corr_radius)
+        body = nn.remat(body, prevent_cse=False, policy=_save_conv_outputs(cfg.remat))
+        scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
                        in_axes=(nn.broadcast, nn.broadcast, nn.broadcast), length=iters)
-        (coords1, net), (flow_up, flow_low) = scan(
-            hidden_dim=cfg.hidden_dim, corr_radius=cfg.corr_radius, name="update_block")(
-            (coords0, net), pyramid, inp, coords0)
+        (coords1, net), (flow_up, flow_low) = scan(block, (coords0, net), pyramid, gru_ctx, coords0)
 
         confidence = None
         if cfg.confidence:

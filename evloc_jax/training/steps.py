@@ -56,7 +56,8 @@ def train_step_fn(model, cfg):
         out, new_vars = model.apply(variables, batch["depth"], batch["events"], iters=iters,
                                     train=True, rngs={"dropout": key}, mutable=["batch_stats"])
         target, mask = step_targets(out, batch, cfg)
-        loss, metrics = sequence_loss(out.flow_up, target, mask, gamma)
+        with jax.named_scope("sequence_loss"):
+            loss, metrics = sequence_loss(out.flow_up, target, mask, gamma)
         if pose_weight > 0.0:
             if "intrinsics" not in batch:
                 raise ValueError("train.pose_loss_weight > 0 needs the batch's intrinsics")
@@ -83,8 +84,9 @@ def train_step_fn(model, cfg):
         key = jax.random.fold_in(state.rng, state.step)
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (loss, (metrics, batch_stats)), grads = grad_fn(state.params, state, batch, key)
-        grad_norm = optax.tree.norm(grads)
-        new_state = state.apply_gradients(grads, batch_stats)
+        with jax.named_scope("optimizer"):
+            grad_norm = optax.tree.norm(grads)
+            new_state = state.apply_gradients(grads, batch_stats)
         ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
         # a non-finite step keeps the previous state (the loop stops on it)
         new_state = jax.tree.map(lambda new, old: jnp.where(ok, new, old), new_state, state)
