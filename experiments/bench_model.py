@@ -1,169 +1,277 @@
-"""Speed of EventDepthRAFT: compile time and median step time, forward and training step.
+"""Speed and memory of EventDepthRAFT against its baseline: one table, both side by side.
 
-    python experiments/bench_model.py            # 600 x 960 and 256 x 320
-    python experiments/bench_model.py --small    # 256 x 320 only (CPU-friendly)
-    python experiments/bench_model.py --oam --remat --repeats 5
-    python experiments/bench_model.py --sizes 600x960 --train-batch 1 --remat   # fits 24 GB
-    python experiments/bench_model.py --config configs/synthetic_small.toml --sizes 96x128 \
-        --train-batch 4 --train-iters 6 --test-iters 12 --widths 64,96,128 32,48,64
-        # the small model's encoder stage widths; ratios against the first
+    python experiments/bench_model.py                         # every case, baseline and new
+    python experiments/bench_model.py --cases fwd-256x320,train-256x320-b2 --rounds 5
+    python experiments/bench_model.py --impls new --cases train-600x960-b2
+    python experiments/bench_model.py --remat                 # RAFTConfig(remat=True) everywhere
+    python experiments/bench_model.py --list                  # the cases
 
-Forward: test mode (batch 1, 24 iterations). Training step: batch 2, 12 iterations, RAFT sequence
-loss (gamma 0.8) against a random target on a random mask, gradients, AdamW (lr 4e-5, wd 1e-4,
-eps 1e-8) with global-norm clipping 1.0, batch-norm statistics updated. Inputs are random; the
-time does not depend on values. ``--config`` takes the network of an experiment TOML (its [model]
-section) instead of the release's; ``--widths`` measures each listed ``encoder_widths`` in turn.
-Prints one markdown table row per (size, widths, mode) as soon as it is measured, with the ratio
-of its step time to the first widths' in this run.
+Implementations (``--impls``): ``new`` is ``evloc_jax.models.EventDepthRAFT``; ``baseline`` is
+``experiments/baseline_model.py``, a frozen copy of the network before the speed work (docs/
+models.md, "Speed"), with the same parameter tree, so both run on the same variables and batch.
+
+Cases: the forward in test mode (``iters`` iterations, the last upsampled flow returned) and the
+training step of ``evloc_jax.training.steps`` (sequence loss, gamma 0.8, global-norm clipping,
+AdamW, batch-norm statistics, the state donated), at 256 x 320 and 600 x 960 with the release's
+network (6,308,704 parameters), and at the synthetic configs' crops and networks
+(configs/synthetic_small.toml, evloc_jax/assets/demo_small.toml: batch 4, ``train.iters`` /
+``eval.iters``). Inputs are random (the time does not depend on the values).
+
+Per case and implementation: compile time (``lower().compile()``); the median step time over
+``--rounds`` rounds that alternate between the implementations (after one warm-up call each), so
+that both see the same load on a shared machine; XLA's own memory count of the compiled step
+(``compiled.memory_analysis()``: arguments + outputs + temporaries - aliased, "XLA GB"); and the
+peak resident memory of a fresh subprocess that compiles and runs the case once (``getrusage``
+max RSS, "RSS GB": includes the Python/JAX runtime, ~0.3 GB, and the compiler). A case whose XLA
+count exceeds ``--max-gb`` is compiled but not run (its memory is reported, its time is not).
+Ratios are baseline / new (> 1: new is faster / leaner).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import os
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+SYNTHETIC = {"synthetic_small": ROOT / "configs" / "synthetic_small.toml",
+             "demo_small": ROOT / "evloc_jax" / "assets" / "demo_small.toml"}
+
+# name -> (kind, network, (H, W) or None for the config's crop, batch, iterations or None)
+CASES = {
+    "fwd-256x320": ("forward", "release", (256, 320), 1, 24),
+    "fwd-600x960": ("forward", "release", (600, 960), 1, 24),
+    "train-256x320-b2": ("train", "release", (256, 320), 2, 12),
+    "train-600x960-b1": ("train", "release", (600, 960), 1, 12),
+    "train-600x960-b2": ("train", "release", (600, 960), 2, 12),
+    "fwd-synthetic_small": ("forward", "synthetic_small", None, 4, None),
+    "train-synthetic_small": ("train", "synthetic_small", None, 4, None),
+    "fwd-demo_small": ("forward", "demo_small", None, 4, None),
+    "train-demo_small": ("train", "demo_small", None, 4, None),
+}
+IMPLS = ("baseline", "new")
 
 
-def _sequence_loss(preds, target, mask, gamma=0.8):
-    """Minimal RAFT sequence loss (used when evloc_jax.training.loss is absent)."""
-    import jax.numpy as jnp
+def experiment_config(case: str, remat: bool = False):
+    """(evloc_jax.config.Config, RAFTConfig, kind, (H, W), batch, iters) of a case."""
+    from evloc_jax.config import Config, load_config, model_config
 
-    n = preds.shape[0]
-    w = gamma ** jnp.arange(n - 1, -1, -1, dtype=jnp.float32)
-    err = jnp.sqrt(jnp.sum((preds - target) ** 2, axis=-1))
-    valid = mask.astype(jnp.float32)
-    per_iter = jnp.sum(err * valid, axis=(1, 2, 3)) / (jnp.sum(valid) + 1e-5)
-    return jnp.sum(w * per_iter)
-
-
-def _timed(fn, args, repeats):
-    import jax
-
-    t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    times = []
-    out = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    return compile_s, statistics.median(times), out
+    kind, network, size, batch, iters = CASES[case]
+    if network == "release":
+        cfg = Config()
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, crop=size, batch_size=batch),
+                                  train=dataclasses.replace(cfg.train, iters=iters))
+    else:
+        cfg = load_config(SYNTHETIC[network])
+        size = tuple(cfg.data.crop)
+        iters = cfg.train.iters if kind == "train" else cfg.eval.iters
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, batch_size=batch))
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, remat=remat),
+                              eval=dataclasses.replace(cfg.eval, iters=iters))
+    return cfg, model_config(cfg), kind, tuple(size), batch, iters
 
 
-def bench(size, args, widths=None, baseline=None):
-    import dataclasses
+def make_model(impl: str, raft_cfg):
+    if impl == "new":
+        from evloc_jax.models import EventDepthRAFT
 
-    import jax
+        return EventDepthRAFT(raft_cfg)
+    if impl == "baseline":
+        from baseline_model import BaselineRAFT
+
+        return BaselineRAFT(raft_cfg)
+    raise ValueError(f"implementation {impl!r}; use one of {IMPLS}")
+
+
+def random_batch(raft_cfg, size, batch, seed=0) -> dict:
     import jax.numpy as jnp
     import numpy as np
-    import optax
 
-    from evloc_jax.models import EventDepthRAFT, RAFTConfig, count_params, init_variables
-
-    try:
-        from evloc_jax.training.loss import sequence_loss
-
-        def loss_of(preds, target, mask):
-            return sequence_loss(preds, target, mask, 0.8)[0]
-    except ImportError:  # pragma: no cover - standalone use of the models package
-        loss_of = _sequence_loss
-
+    rng = np.random.default_rng(seed)
     h, w = size
-    if args.config:
-        from evloc_jax.config import load_config, model_config
-
-        cfg = dataclasses.replace(model_config(load_config(args.config)), image_size=(h, w),
-                                  remat=args.remat)
-    else:
-        cfg = RAFTConfig(oam=args.oam, image_size=(h, w), remat=args.remat)
-    if widths is not None:
-        cfg = dataclasses.replace(cfg, encoder_widths=tuple(widths))
-    label = f"{h}x{w} {'/'.join(map(str, cfg.encoder_widths))}"
-    baseline = {} if baseline is None else baseline
-    model = EventDepthRAFT(cfg)
-    variables = init_variables(model, jax.random.PRNGKey(0))
-    n_params = count_params(variables)
-    rng = np.random.default_rng(0)
-    rows = []
-
-    d1 = jnp.asarray(rng.uniform(size=(1, h, w, 1)), jnp.float32)
-    e1 = jnp.asarray(rng.uniform(size=(1, h, w, cfg.event_channels)), jnp.float32)
-    fwd = jax.jit(lambda v, d, e: model.apply(v, d, e, iters=args.test_iters).flow_up[-1])
-    c, m, _ = _timed(fwd, (variables, d1, e1), args.repeats)
-    rows.append((label, f"forward b1 it{args.test_iters}", n_params, c, m,
-                 m / baseline.setdefault((size, "fwd"), m)))
-    _print_row(rows[-1])
-
-    b = args.train_batch
-    d2 = jnp.asarray(rng.uniform(size=(b, h, w, 1)), jnp.float32)
-    e2 = jnp.asarray(rng.uniform(size=(b, h, w, cfg.event_channels)), jnp.float32)
-    target = jnp.asarray(rng.normal(0, 5, size=(b, h, w, 2)), jnp.float32)
-    mask = jnp.asarray(rng.uniform(size=(b, h, w)) < 0.3)
-    tx = optax.chain(optax.clip_by_global_norm(1.0),
-                     optax.adamw(4e-5, eps=1e-8, weight_decay=1e-4))
-    params, bstats = variables["params"], variables.get("batch_stats", {})
-    opt_state = tx.init(params)
-
-    def step(params, bstats, opt_state, key):
-        def loss_fn(p):
-            out, upd = model.apply({"params": p, "batch_stats": bstats}, d2, e2,
-                                   iters=args.train_iters, train=True, mutable=["batch_stats"],
-                                   rngs={"dropout": key})
-            return loss_of(out.flow_up, target, mask), upd["batch_stats"]
-
-        (loss, new_bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), new_bs, opt_state, loss
-
-    train = jax.jit(step)
-    c, m, out = _timed(train, (params, bstats, opt_state, jax.random.PRNGKey(1)), args.repeats)
-    assert np.isfinite(float(out[-1]))
-    rows.append((label, f"train b{b} it{args.train_iters}", n_params, c, m,
-                 m / baseline.setdefault((size, "train"), m)))
-    _print_row(rows[-1])
-    return rows
+    return {"depth": jnp.asarray(rng.uniform(size=(batch, h, w, 1)), jnp.float32),
+            "events": jnp.asarray(rng.uniform(size=(batch, h, w, raft_cfg.event_channels)),
+                                  jnp.float32),
+            "flow": jnp.asarray(rng.normal(0, 5, size=(batch, h, w, 2)), jnp.float32),
+            "mask": jnp.asarray(rng.uniform(size=(batch, h, w)) < 0.3)}
 
 
-def _print_row(row) -> None:
-    size, mode, n, c, m, ratio = row
-    print(f"| {size} | {mode} | {n:,} | {c:.1f} | {m:.3f} | {ratio:.2f} |", flush=True)
+class Case:
+    """One (case, implementation): ``compile()`` then ``run()`` (one timed call, state threaded)."""
+
+    def __init__(self, case: str, impl: str, remat: bool = False, variables=None):
+        import jax
+
+        from evloc_jax.models import EventDepthRAFT, init_variables
+
+        self.case, self.impl = case, impl
+        self.cfg, self.raft_cfg, self.kind, self.size, self.batch, self.iters = \
+            experiment_config(case, remat)
+        self.model = make_model(impl, self.raft_cfg)
+        if variables is None:
+            variables = init_variables(EventDepthRAFT(self.raft_cfg), jax.random.PRNGKey(0))
+        self.variables = variables
+        data = random_batch(self.raft_cfg, self.size, self.batch)
+        if self.kind == "forward":
+            model, iters = self.model, self.iters
+            self.fn = jax.jit(lambda v, d, e: model.apply(v, d, e, iters=iters).flow_up[-1])
+            self.args = [variables, data["depth"], data["events"]]
+        else:
+            from evloc_jax.training.state import TrainState
+            from evloc_jax.training.optim import make_optimizer
+            from evloc_jax.training.steps import train_step_fn
+
+            tx = make_optimizer(self.cfg.train, steps_per_epoch=1000)
+            params = variables["params"]
+            copy = lambda t: jax.tree.map(lambda x: jax.numpy.array(x, copy=True), t)
+            self.state = TrainState(step=jax.numpy.zeros((), jax.numpy.int32), params=copy(params),
+                                    batch_stats=copy(variables.get("batch_stats", {})),
+                                    opt_state=tx.init(params),
+                                    rng=jax.random.PRNGKey(1), tx=tx)
+            self.fn = jax.jit(train_step_fn(self.model, self.cfg), donate_argnums=0)
+            self.args = [self.state, data]
+        self.compiled = None
+        self.cpu_times = []
+
+    def compile(self) -> float:
+        t0 = time.perf_counter()
+        self.compiled = self.fn.lower(*self.args).compile()
+        return time.perf_counter() - t0
+
+    def xla_bytes(self) -> dict:
+        m = self.compiled.memory_analysis()
+        out = {k: int(getattr(m, k + "_size_in_bytes", 0) or 0)
+               for k in ("argument", "output", "temp", "alias", "generated_code")}
+        out["peak"] = out["argument"] + out["output"] + out["temp"] - out["alias"]
+        return out
+
+    def run(self) -> float:
+        import jax
+
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = self.compiled(*self.args)
+        jax.block_until_ready(out)
+        dt = time.perf_counter() - t0
+        self.cpu_times.append(time.process_time() - c0)
+        if self.kind == "train":
+            self.args[0], metrics = out
+            if not bool(metrics["finite"]):
+                raise RuntimeError(f"{self.case} ({self.impl}): non-finite training step")
+        return dt
+
+
+def child(case: str, impl: str, remat: bool, max_gb: float) -> dict:
+    """Compile and run one case once in this (fresh) process; its peak RSS and XLA count."""
+    import resource
+
+    c = Case(case, impl, remat)
+    compile_s = c.compile()
+    xla = c.xla_bytes()
+    ran = xla["peak"] <= max_gb * 2**30
+    if ran:
+        c.run()
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+    return {"case": case, "impl": impl, "compile_s": compile_s, "xla": xla, "ran": ran,
+            "rss": rss}
+
+
+def measure_memory(case, impl, remat, max_gb) -> dict:
+    cmd = [sys.executable, __file__, "--child", case, impl, "--max-gb", str(max_gb)]
+    if remat:
+        cmd.append("--remat")
+    res = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+    if res.returncode != 0:
+        return {"case": case, "impl": impl, "error": (res.stderr or res.stdout)[-400:]}
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def gb(x) -> str:
+    return "-" if x is None else f"{x / 2**30:.2f}"
+
+
+def ratio(a, b) -> str:
+    return "-" if not a or not b else f"{a / b:.2f}"
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--small", action="store_true", help="only 256 x 320")
-    p.add_argument("--oam", action="store_true", help="with the OAM head")
-    p.add_argument("--remat", action="store_true", help="rematerialise the update iterations")
-    p.add_argument("--repeats", type=int, default=5, help="timed runs after compilation")
-    p.add_argument("--test-iters", type=int, default=24)
-    p.add_argument("--train-iters", type=int, default=12)
-    p.add_argument("--train-batch", type=int, default=2)
-    p.add_argument("--sizes", default=None, help="e.g. 600x960,256x320 (default: both, --small: 256x320)")
-    p.add_argument("--config", default=None, help="experiment TOML whose [model] is measured")
-    p.add_argument("--widths", nargs="+", default=None,
-                   help="encoder stage widths to compare, e.g. 64,96,128 32,48,64 (first = baseline)")
+    p.add_argument("--cases", default=",".join(CASES), help="comma-separated (see --list)")
+    p.add_argument("--impls", default=",".join(IMPLS), help="baseline,new (the first is the ratio's)")
+    p.add_argument("--rounds", type=int, default=3, help="timed rounds (alternating) per case")
+    p.add_argument("--remat", action="store_true", help="RAFTConfig(remat=True) for every case")
+    p.add_argument("--max-gb", type=float, default=12.0,
+                   help="do not run a case whose XLA memory count exceeds this (GiB)")
+    p.add_argument("--no-rss", action="store_true", help="skip the fresh-process memory runs")
+    p.add_argument("--json", default=None, help="also write the rows here")
+    p.add_argument("--list", action="store_true")
+    p.add_argument("--child", nargs=2, metavar=("CASE", "IMPL"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    variants = [None] if not args.widths else [tuple(int(v) for v in x.split(",")) for x in args.widths]
-    if any(v is not None and (len(v) != 3 or min(v) < 1) for v in variants):
-        p.error("--widths takes three positive ints per variant, e.g. 32,48,64")
+    if args.list:
+        for name, spec in CASES.items():
+            print(name, spec)
+        return 0
+    if args.child:
+        print(json.dumps(child(*args.child, args.remat, args.max_gb)))
+        return 0
+    cases = [c for c in args.cases.split(",") if c]
+    impls = [i for i in args.impls.split(",") if i]
+    bad = [c for c in cases if c not in CASES] + [i for i in impls if i not in IMPLS]
+    if bad:
+        p.error(f"unknown case or implementation: {bad} (see --list)")
+
     import jax
 
-    sizes = [(256, 320)] if args.small else [(600, 960), (256, 320)]
-    if args.sizes:
-        sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__},"
-          f" oam={args.oam}, remat={args.remat}, repeats={args.repeats}")
-    print("| size, widths | mode | params | compile s | median step s | ratio |")
-    print("|---|---|---|---|---|---|", flush=True)
-    baseline: dict = {}
-    for size in sizes:
-        for widths in variants:
-            bench(size, args, widths, baseline)
+          f" remat={args.remat}, rounds={args.rounds}, {os.cpu_count()} CPUs", flush=True)
+    print("| case | impl | compile s | step s | RSS GB | XLA GB | time ratio | RSS ratio |"
+          " XLA ratio |")
+    print("|---|---|---|---|---|---|---|---|---|", flush=True)
+    rows = []
+    for case in cases:
+        mem = {}
+        if not args.no_rss:
+            for impl in impls:
+                mem[impl] = measure_memory(case, impl, args.remat, args.max_gb)
+        built, times, compile_s, xla = {}, {}, {}, {}
+        variables = None
+        for impl in impls:
+            c = Case(case, impl, args.remat, variables)
+            variables = c.variables
+            compile_s[impl] = c.compile()
+            xla[impl] = c.xla_bytes()
+            if xla[impl]["peak"] <= args.max_gb * 2**30:
+                c.run()  # warm-up
+                built[impl], times[impl] = c, []
+        for _ in range(args.rounds):
+            for impl in built:
+                times[impl].append(built[impl].run())
+        base = impls[0]
+        for impl in impls:
+            t = statistics.median(times[impl]) if times.get(impl) else None
+            m = mem.get(impl, {})
+            rss = m.get("rss") if m.get("ran") else None
+            row = {"case": case, "impl": impl, "compile_s": compile_s[impl], "step_s": t,
+                   "times": times.get(impl), "rss": rss, "xla": xla[impl],
+                   "error": m.get("error")}
+            rows.append(row)
+            tb = statistics.median(times[base]) if times.get(base) else None
+            rb = (mem.get(base, {}).get("rss") if mem.get(base, {}).get("ran") else None)
+            print(f"| {case} | {impl} | {compile_s[impl]:.1f} | "
+                  f"{'not run' if t is None else f'{t:.3f}'} | {gb(rss)} | "
+                  f"{gb(xla[impl]['peak'])} | {ratio(tb, t)} | {ratio(rb, rss)} | "
+                  f"{ratio(xla[base]['peak'], xla[impl]['peak'])} |", flush=True)
+        del built
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
 
 
