@@ -1,40 +1,25 @@
 """The ``evloc`` command.
 
-Each sub-command lives in its own module, which defines ``HELP`` (one line),
-``add_arguments(parser)`` and ``run(args) -> int``. Command modules keep their top-level imports
-light (argparse only) and import JAX and friends inside ``run``, so ``evloc --help`` stays fast.
-A sub-command appears here once its module exists in the installed package.
+Each sub-command is a module of ``evloc_jax.commands`` that defines ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``; this file only dispatches to them.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
 
 # name -> module; listed in the order a newcomer meets them
 COMMANDS = {
-    "demo": "evloc_jax.demo",
+    "demo": "evloc_jax.commands.demo",
     "simulate": "evloc_jax.data.synthetic.command",
-    "preprocess": "evloc_jax.data.preprocess",
-    "train": "evloc_jax.training.command",
-    "evaluate": "evloc_jax.pose.evaluate_command",
-    "localize": "evloc_jax.pose.localize_command",
-    "info": "evloc_jax.info",
+    "preprocess": "evloc_jax.commands.preprocess",
+    "train": "evloc_jax.commands.train",
+    "evaluate": "evloc_jax.commands.evaluate",
+    "localize": "evloc_jax.commands.localize",
+    "info": "evloc_jax.commands.info",
 }
-
-
-def _available_commands() -> dict[str, object]:
-    found = {}
-    for name, module_name in COMMANDS.items():
-        try:
-            spec = importlib.util.find_spec(module_name)
-        except ModuleNotFoundError:
-            spec = None
-        if spec is not None:
-            found[name] = importlib.import_module(module_name)
-    return found
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"evloc-jax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, module in _available_commands().items():
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)

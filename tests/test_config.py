@@ -1,13 +1,14 @@
 import dataclasses
-import sys
-import types
+import json
 from pathlib import Path
 
 import pytest
 
-from evloc_jax.config import (Config, DataConfig, ModelConfig, TrainConfig, config_from_dict,
-                              config_to_dict, diff_configs, load_config, model_config,
+from evloc_jax.config import (Config, config_from_dict, config_to_dict, diff_configs, load_config,
                               read_saved_config, save_config)
+from evloc_jax.data.config import DataConfig
+from evloc_jax.models.config import RAFTConfig
+from evloc_jax.training.config import TrainConfig
 
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))
 
@@ -24,9 +25,11 @@ def test_defaults_follow_the_spec():
     assert cfg.data.max_rot_deg == 5.0 and cfg.data.max_trans == 0.5 and cfg.data.max_z == 0.1
     assert cfg.data.train_cameras == ("left", "right") and cfg.data.batch_size == 2
     assert (cfg.train.lr, cfg.train.weight_decay, cfg.train.eps) == (4e-5, 1e-4, 1e-8)
-    assert (cfg.train.iters, cfg.eval.iters, cfg.train.gamma) == (12, 24, 0.8)
+    assert (cfg.train.iters, cfg.localize.iters, cfg.train.gamma) == (12, 24, 0.8)
     assert (cfg.train.warmup, cfg.train.clip_norm, cfg.train.oam_gradient) == (0.05, 1.0, "stop")
-    assert cfg.model == ModelConfig(2, 256, 128, 128, 4, 4, 0.0, False, 0.1, "release", False)
+    assert (cfg.localize.max_reproj_error, cfg.localize.passes, cfg.localize.edge_align) == (12.0, 1, False)
+    assert cfg.model == RAFTConfig(2, 256, 128, 128, 4, 4, 12, 0.0, False, (600, 960), 0.1,
+                                   "release", False, "batch", (64, 96, 128))
     hash(cfg)  # hashable: usable as a static jit argument
 
 
@@ -62,11 +65,14 @@ def test_types_lists_and_ints_for_floats(tmp_path):
     ("[data]\naugment = 1\n", "data.augment must be true or false"),
     ("[data]\ncrop = [600]\n", "data.crop must be a list of 2 values"),
     ("[data]\ncrop = [600, 950]\n", "multiples of 8"),
-    ('[data]\nrepresentation = "voxel"\n', "model.event_channels = 2"),
+    ('[data]\nrepresentation = "events"\n', "data.representation = 'events'"),
     ('[train]\noam_gradient = "maybe"\n', "train.oam_gradient"),
     ('[data]\ntrain_cameras = ["middle"]\n', "train_cameras"),
     ("seed = true\n", "seed must be an integer"),
-    ("[data]\nsmall_offset_p = 1.5\n", "data.small_offset_p = 1.5 must lie in [0, 1]"),
+    ("[data]\nsmall_offset_p = 0.5\n", "unknown key data.small_offset_p"),
+    ("[localize]\npasses = 0\n", "localize.passes = 0 must be >= 1"),
+    ("[edge_align]\npx = []\n", "edge_align.px = [] must be a non-empty list"),
+    ('[eval]\nmetric = "l2"\n', "eval.metric = 'l2'"),
     ("[train]\npose_loss_weight = -1.0\n", "train.pose_loss_weight = -1.0 must be >= 0"),
     ("[model]\noam = true\n[train]\npose_loss_weight = 1.0\n", "not supported with model.oam"),
     ("[train]\npose_loss_inlier_px = -2.0\n", "train.pose_loss_inlier_px = -2.0 must be >= 0"),
@@ -88,10 +94,10 @@ def test_invalid_toml_and_missing_file(tmp_path):
 def test_overrides_are_toml_values(tmp_path):
     path = write(tmp_path, "[train]\nlr = 4e-5\n")
     cfg = load_config(path, overrides=["train.lr=1e-4", "seed=7", 'data.root="/x"',
-                                       "data.representation=voxel", "model.event_channels=10",
-                                       "data.crop=[16, 24]"])
+                                       "data.representation=voxel", "data.crop=[16, 24]"])
     assert cfg.train.lr == 1e-4 and cfg.seed == 7 and cfg.data.root == "/x"
     assert cfg.data.representation == "voxel" and cfg.data.crop == (16, 24)
+    assert cfg.model.event_channels == 10 and cfg.model.image_size == (16, 24)
     with pytest.raises(ValueError, match="train.epochs must be an integer"):
         load_config(path, overrides=["train.epochs=many"])
     with pytest.raises(ValueError, match="section.key=value"):
@@ -113,49 +119,86 @@ def test_save_read_round_trip_and_diff(tmp_path):
     assert config_from_dict(config_to_dict(cfg)) == cfg
 
 
-def test_model_config_builds_the_real_raftconfig():
+def test_the_model_section_is_the_network_config_with_derived_fields():
     from evloc_jax.models import RAFTConfig
 
     cfg = load_config(Path(CONFIGS[0]).parent / "synthetic_tiny.toml")
-    rc = model_config(cfg)
-    assert isinstance(rc, RAFTConfig)
-    assert rc.image_size == cfg.data.crop and rc.iters == cfg.train.iters
-    assert (rc.feature_dim, rc.corr_levels, rc.oam) == (32, 2, False)
-    assert model_config(Config()) == RAFTConfig()  # the defaults agree
+    assert isinstance(cfg.model, RAFTConfig)
+    assert cfg.model.image_size == cfg.data.crop and cfg.model.iters == cfg.train.iters
+    assert (cfg.model.feature_dim, cfg.model.corr_levels, cfg.model.oam) == (32, 2, False)
+    assert Config().model == RAFTConfig()  # the defaults agree
+    voxel = config_from_dict({"data": {"representation": "voxel", "crop": [32, 48]},
+                              "train": {"iters": 3}})
+    assert (voxel.model.event_channels, voxel.model.image_size, voxel.model.iters) == (10, (32, 48), 3)
+    grey = config_from_dict({"data": {"representation": "grayscale"}})
+    assert grey.model.event_channels == 1
 
 
-def test_model_config_builds_raftconfig_lazily(monkeypatch):
-    """With a stand-in evloc_jax.models (the real one may not be merged yet)."""
+@pytest.mark.parametrize("model,needle", [
+    ({"event_channels": 10}, "model.event_channels = 10 but it is derived"),
+    ({"image_size": [64, 64]}, "model.image_size = [64, 64] but it is derived"),
+    ({"iters": 5}, "model.iters = 5 but it is derived"),
+    ({"context_norm": "group"}, "context_norm must be 'batch' or 'instance'"),
+])
+def test_derived_and_bad_model_fields_name_the_key(tmp_path, model, needle):
+    text = "[model]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in model.items())
+    path = write(tmp_path, text)
+    with pytest.raises(ValueError) as err:
+        load_config(path)
+    assert needle in str(err.value) and str(path) in str(err.value)
 
-    @dataclasses.dataclass(frozen=True)
-    class RAFTConfig:
-        event_channels: int = 2
-        feature_dim: int = 256
-        hidden_dim: int = 128
-        context_dim: int = 128
-        corr_levels: int = 4
-        corr_radius: int = 4
-        dropout: float = 0.0
-        oam: bool = False
-        iters: int = 12
-        image_size: tuple = (600, 960)
 
-    fake = types.ModuleType("evloc_jax.models")
-    fake.RAFTConfig = RAFTConfig
-    monkeypatch.setitem(sys.modules, "evloc_jax.models", fake)
-    cfg = config_from_dict({"data": {"crop": [32, 48]}, "model": {"feature_dim": 32, "oam": True},
-                            "train": {"iters": 3}})
-    rc = model_config(cfg)
-    assert rc == RAFTConfig(feature_dim=32, oam=True, iters=3, image_size=(32, 48))
+def test_a_saved_config_with_its_derived_fields_reads_back(tmp_path):
+    cfg = config_from_dict({"data": {"representation": "voxel"}})
+    assert config_from_dict(json.loads(json.dumps(config_to_dict(cfg)))) == cfg
 
-    @dataclasses.dataclass(frozen=True)
-    class Narrow:
-        event_channels: int = 2
 
-    fake.RAFTConfig = Narrow
-    assert model_config(Config()) == Narrow()
-    with pytest.raises(ValueError, match="RAFTConfig has no field feature_dim"):
-        model_config(cfg)
+def test_replacing_the_data_out_of_step_with_the_model_is_refused():
+    cfg = Config()
+    with pytest.raises(ValueError, match="must follow the data"):
+        dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, crop=(64, 64)))
+
+
+def test_moved_keys_say_where_they_went(tmp_path):
+    with pytest.raises(ValueError, match="eval.iters is now localize.iters"):
+        load_config(write(tmp_path, "[eval]\niters = 12\n"))
+    with pytest.raises(ValueError, match="eval.edge_cell is now edge_align.cell"):
+        load_config(write(tmp_path, "[eval]\nedge_cell = 0.05\n"))
+    with pytest.raises(ValueError, match="eval.passes is now localize.passes"):
+        load_config(write(tmp_path, ""), overrides=["eval.passes=2"])
+
+
+def test_every_default_is_written_once():
+    """The defaults that two sections share come from one place."""
+    from evloc_jax.geometry import depth
+    from evloc_jax.pose.pnp import PnPOptions
+
+    cfg = Config()
+    assert (cfg.data.occlusion_kernel, cfg.data.occlusion_threshold, cfg.data.max_depth) == (
+        depth.OCCLUSION_KERNEL, depth.OCCLUSION_THRESHOLD, depth.MAX_DEPTH)
+    assert cfg.localize.max_reproj_error == PnPOptions().max_reproj_error
+    assert cfg.localize.pnp == PnPOptions()
+
+
+@pytest.mark.parametrize("data,needle", [
+    ({"val_sequence": "a", "train_sequences": ["a"]}, "also a training sequence"),
+    ({"val_sequence": "t", "test_sequence": "t"}, "val_on_test"),
+    ({"val_sequence": "v", "val_share": 0.1}, "both set"),
+    ({"val_share": 1.0}, r"data.val_share = 1.0 must lie in \[0, 1\)"),
+])
+def test_validation_is_apart_from_test_and_training(data, needle):
+    with pytest.raises(ValueError, match=needle):
+        config_from_dict({"data": data})
+    if "test_sequence" in data:  # selecting on the test set only when asked for explicitly
+        cfg = config_from_dict({"data": {**data, "val_on_test": True}})
+        assert cfg.data.val_sequence == cfg.data.test_sequence
+
+
+def test_every_config_validates_apart_from_its_test_sequence():
+    for path in CONFIGS:
+        d = load_config(path).data
+        assert d.has_validation, path.name
+        assert d.val_sequence != d.test_sequence and not d.val_on_test, path.name
 
 
 def test_sections_are_frozen():

@@ -8,8 +8,8 @@ import pytest
 from evloc_jax.data import cache
 from evloc_jax.data.m3ed import M3EDSequence
 from evloc_jax.data.preprocess import preprocess
-from test_data_samples import _cfg
-from test_data_readers import write_tiny_m3ed
+from conftest import data_config
+from conftest import write_tiny_m3ed
 
 
 def _count_frame(w, h, wd):
@@ -25,7 +25,7 @@ def test_preprocess_writes_resumes_and_matches(tmp_path):
     root = tmp_path / "data"
     root.mkdir()
     write_tiny_m3ed(root)
-    cfg = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=2)
+    cfg = data_config(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=2)
     stats = preprocess(cfg, chunk=4, progress=False)
     assert stats["frames"] == 6 and stats["maps"] == 6 and stats["skipped"] == 0
     seq = M3EDSequence(root, "tiny")
@@ -43,7 +43,7 @@ def test_preprocess_writes_resumes_and_matches(tmp_path):
     # a time surface from the batched cache equals the one-window path (padding changes nothing)
     from evloc_jax.data.samples import event_frame
 
-    ts_cfg = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=4,
+    ts_cfg = data_config(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=4,
                   representation="ts")
     preprocess(ts_cfg, chunk=4, progress=False)
     for i in (4, 5):
@@ -59,13 +59,13 @@ def test_preprocess_writes_resumes_and_matches(tmp_path):
     recorded = json.loads((tmp_path / "cache" / cache.SETTINGS_FILE).read_text())
     assert recorded == {"window_us": 100_000, "local_map_x": [-1.0, 10.0], "local_map_y": [-5.0, 5.0]}
     SampleSource(ts_cfg, "test")  # the same settings read the cache
-    short = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=4,
+    short = data_config(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=4,
                  representation="ts", window_us=50_000)
     with pytest.raises(ValueError, match=r"window_us = 100000 there, 50000 here.*another data.cache_dir"):
         SampleSource(short, "train")
     with pytest.raises(ValueError, match="window_us"):
         preprocess(short, chunk=4, progress=False)
-    SampleSource(_cfg(root, cache_dir="", window_us=50_000), "test")  # no cache: no check
+    SampleSource(data_config(root, cache_dir="", window_us=50_000), "test")  # no cache: no check
 
 
 def test_evloc_preprocess_command(tmp_path, capsys):

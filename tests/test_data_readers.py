@@ -11,57 +11,7 @@ import pytest
 from evloc_jax.data.m3ed import M3EDSequence
 from evloc_jax.data.mvsec import MVSECSequence, parse_kalibr_yaml, voxel_downsample
 from evloc_jax.data.pcd import _lzf_decompress, read_pcd, read_pcd_fields, write_pcd
-
-
-def _rot_z(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-
-def _T(R, t):
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
-
-
-def write_tiny_m3ed(root, name="tiny", n_events=5000, with_ovc=True):
-    """A tiny M3ED layout by hand: returns the arrays written, for hand-computed expectations."""
-    rng = np.random.default_rng(0)
-    t = np.sort(rng.integers(0, 1_000_000, n_events)).astype(np.int64)  # 1 s of events
-    x = rng.integers(0, 64, n_events).astype(np.uint16)
-    y = rng.integers(0, 48, n_events).astype(np.uint16)
-    p = rng.integers(0, 2, n_events).astype(np.int8)
-    ms = np.searchsorted(t, np.arange(0, 1001) * 1000).astype(np.uint64)
-    T_left_lidar = _T(np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0.0]]), [0.1, -0.2, 0.05])
-    T_left_right = _T(_rot_z(0.01), [0.12, 0.0, 0.0])  # right-camera points -> left frame
-    with h5py.File(root / f"{name}_data.h5", "w") as f:
-        for cam, T in (("left", np.eye(4)), ("right", T_left_right)):
-            g = f.create_group(f"prophesee/{cam}")
-            for k, v in (("x", x), ("y", y), ("t", t), ("p", p), ("ms_map_idx", ms)):
-                g.create_dataset(k, data=v, chunks=True, compression="lzf")
-            c = g.create_group("calib")
-            c["intrinsics"] = np.array([50.0, 51.0, 32.0, 24.0]) + (cam == "right")
-            c["distortion_model"] = "radtan"
-            c["distortion_coeffs"] = np.zeros(4)
-            c["resolution"] = np.array([64, 48])
-            c["T_to_prophesee_left"] = T
-            c["camera_model"] = "pinhole"
-        f["ouster/calib/T_to_prophesee_left"] = T_left_lidar
-        if with_ovc:
-            f["ovc/left/data"] = np.arange(5 * 8 * 12, dtype=np.uint8).reshape(5, 8, 12, 1)
-            f["ovc/ts"] = np.array([0, 250_000, 500_000, 750_000, 1_000_000], np.int64)
-    n_pose = 10
-    ts = (np.arange(n_pose) * 100_000 + 50_000).astype(np.int64)
-    Ln_T_L0 = np.stack([_T(_rot_z(0.05 * i), [-0.3 * i, 0.1, 0.0]) for i in range(n_pose)])
-    with h5py.File(root / f"{name}_pose_gt.h5", "w") as f:
-        f["ts"] = ts
-        f["Ln_T_L0"] = Ln_T_L0
-        f["Cn_T_C0"] = Ln_T_L0
-        f["ts_map_prophesee_left"] = np.searchsorted(t, ts)
-    pts = rng.uniform([-4, -8, -2], [14, 8, 2], (3000, 3)).astype(np.float32)
-    write_pcd(root / f"{name}_global.pcd", pts)
-    return dict(t=t, x=x, y=y, p=p, ts=ts, Ln_T_L0=Ln_T_L0, pts=pts,
-                T_left_lidar=T_left_lidar, T_left_right=T_left_right)
+from conftest import KALIBR, write_tiny_m3ed, write_tiny_mvsec
 
 
 def test_m3ed_windows_poses_intrinsics(tmp_path):
@@ -183,29 +133,6 @@ def test_voxel_downsample_against_loop():
     np.testing.assert_allclose(out, ref, atol=1e-6)
 
 
-KALIBR = """cam0:
-  T_cam_imu:
-  - [1.0, 0.0, 0.0, 0.1]
-  - [0.0, 1.0, 0.0, 0.0]
-  - [0.0, 0.0, 1.0, 0.0]
-  - [0.0, 0.0, 0.0, 1.0]
-  cam_overlaps: [1]
-  camera_model: pinhole
-  distortion_coeffs: [-0.048, 0.011, -0.055, 0.0215]
-  distortion_model: equidistant
-  intrinsics: [226.38, 226.15, 173.64, 133.73]
-  resolution: [346, 260]
-  rostopic: /davis/left/image_raw
-  T_cam0_lidar:
-  - [0.0, -1.0, 0.0, 0.01]
-  - [0.0, 0.0, -1.0, 0.02]
-  - [1.0, 0.0, 0.0, 0.03]
-  - [0.0, 0.0, 0.0, 1.0]   # trailing comment
-cam1:
-  intrinsics: [1, 2, 3, 4]
-"""
-
-
 def test_kalibr_subset(tmp_path):
     from evloc_jax.data.mvsec import read_kalibr_calib
 
@@ -222,33 +149,6 @@ def test_kalibr_subset(tmp_path):
     assert c["intrinsics"] == [226.38, 226.15, 173.64, 133.73]
     assert c["resolution"] == [346, 260] and c["distortion_model"] == "equidistant"
     assert np.asarray(c["T_cam_imu"]).shape == (4, 4) and c["T_cam_imu"][0][3] == 0.1
-
-
-def write_tiny_mvsec(root, name="fly"):
-    """A tiny MVSEC layout by hand (events, 6 poses, 3 NaN-padded scans); returns the arrays."""
-    rng = np.random.default_rng(3)
-    t0 = 1_500_000_000.25
-    n = 3000
-    t = np.sort(rng.uniform(t0, t0 + 1.0, n))
-    ev = np.stack([rng.integers(0, 346, n), rng.integers(0, 260, n), t,
-                   rng.choice([-1.0, 1.0], n)], 1)
-    ev[0, 2] = t0
-    pose_ts = t0 + 0.2 + 0.1 * np.arange(6)
-    T_world_cam = np.stack([_T(_rot_z(0.1 * k), [0.5 * k, 0, 0]) for k in range(6)])
-    T_cam_lidar = _T(np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0.0]]), [0, 0.05, 0])
-    scans = np.full((3, 5, 4), np.nan, np.float32)
-    scans[0, :3, :3] = [[2, 0, 0], [3, 1, 0], [4, -1, 0.5]]
-    scans[2, :2, :3] = [[5, 0, 0], [6, 2, 0]]
-    scans_ts = pose_ts[[0, 2, 4]] + 0.001
-    with h5py.File(root / f"{name}_data.hdf5", "w") as f:
-        f["davis/left/events"] = ev
-        f["velodyne/scans"] = scans
-        f["velodyne/scans_ts"] = scans_ts
-    with h5py.File(root / f"{name}_gt.hdf5", "w") as f:
-        f["davis/left/pose"] = T_world_cam
-        f["davis/left/pose_ts"] = pose_ts
-    return dict(t0=t0, ev=ev, pose_ts=pose_ts, T_world_cam=T_world_cam, T_cam_lidar=T_cam_lidar,
-                scans=scans)
 
 
 def test_mvsec_events_poses_map(tmp_path):

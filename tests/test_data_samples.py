@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -10,6 +9,7 @@ import pytest
 from evloc_jax.data import augment
 from evloc_jax.data.samples import EmptyViewError, SampleSource, assemble
 from evloc_jax.data.splits import load_test_perturbations, pose_range, train_perturbation, train_ids
+from conftest import data_config
 
 H, W = 40, 64
 # the method.md §5 perturbation box of _cfg: tx, ty (m), tz (m, |tz| <= 0.1), rx, ry, rz (rad)
@@ -160,22 +160,25 @@ def test_splits_and_margins():
         pose_range(140, 70, "short")
 
 
-def test_training_perturbations_and_small_offsets():
-    # p = 0 (method.md §5) is the plain uniform box, drawing exactly what rng.uniform(-1, 1, 6) draws
+def test_training_perturbations_are_the_uniform_box():
+    # method.md §5: each component uniform in its range, exactly what rng.uniform(-1, 1, 6) draws
     plain = np.stack([train_perturbation(np.random.default_rng(s), 5.0, 0.5, 0.1) for s in range(4)])
     expect = np.stack([np.random.default_rng(s).uniform(-1, 1, 6) * BOX for s in range(4)])
     np.testing.assert_array_equal(plain, expect)
-    rng = np.random.default_rng(0)
-    n = 4000
-    for p in (0.0, 0.5, 1.0):
-        u = np.stack([train_perturbation(rng, 5.0, 0.5, 0.1, p) for _ in range(n)]) / BOX
-        assert np.all(np.abs(u) <= 1.0)
-        # the largest of 6 normalised components: P(max < a) = a^6 in the box; scaled by c ~ U(0,1)
-        # it is P(c * max < a) = integral_0^1 min(1, (a / c)^6) dc = a * 6/5 for a <= 1
-        a = 0.3
-        expected = (1 - p) * a**6 + p * a * 6 / 5
-        got = np.mean(np.abs(u).max(axis=1) < a)
-        assert abs(got - expected) < 4 * np.sqrt(expected * (1 - expected) / n) + 1e-3, (p, got, expected)
+
+
+def test_validation_share_is_held_out_of_training():
+    from evloc_jax.data.splits import held_out, val_share_ids
+
+    kept, out = held_out(range(70, 490), 0.1)
+    assert kept == range(70, 448) and out == range(448, 490)  # ceil(0.1 * 420) = 42 poses
+    train = train_ids({"a": 150, "b": 145}, ["left", "right"], 70, val_share=0.2)
+    val = val_share_ids({"a": 150, "b": 145}, "left", 70, 0.2)
+    assert [i.index for i in val if i.sequence == "a"] == [78, 79] and len(val) == 2 + 1
+    assert not {(i.sequence, i.index) for i in val} & {(i.sequence, i.index) for i in train}
+    assert len(train) == 2 * 8 + 2 * 4
+    with pytest.raises(ValueError, match="leaves no training or no validation sample"):
+        held_out(range(0, 3), 0.9)
 
 
 def test_authors_csv_and_generated_file(shared_file, tmp_path):
@@ -184,7 +187,7 @@ def test_authors_csv_and_generated_file(shared_file, tmp_path):
     assert params.shape == (420, 6)
     first = [float(v) for v in path.read_text().splitlines()[1].split(",")[1:]]
     np.testing.assert_array_equal(params[0], first)
-    with pytest.raises(ValueError, match="has 420 rows, the test set has 421"):
+    with pytest.raises(ValueError, match="has 420 rows, the split has 421"):
         load_test_perturbations(path, 421, seed=0)
     # round trip through write and read
     from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
@@ -202,25 +205,12 @@ def test_authors_csv_and_generated_file(shared_file, tmp_path):
     np.testing.assert_allclose(b, a)
 
 
-def _cfg(root, **kw):
-    base = dict(dataset="m3ed", root=str(root), train_sequences=("tiny",),
-                train_cameras=("left", "right"), test_sequence="tiny", test_camera="left",
-                test_perturbations="", perturbation_seed=0, max_rot_deg=5.0, max_trans=0.5,
-                max_z=0.1, small_offset_p=0.0, target_out_of_view=False, margin=2, window_us=100_000, crop=(32, 48),
-                local_map_x=(-1.0, 10.0),
-                local_map_y=(-5.0, 5.0), max_depth=10.0, occlusion_kernel=5,
-                occlusion_threshold=3.0, representation="count", augment=True, mirror_p=0.5,
-                rotate_deg=5.0, cache_dir="", batch_size=2, num_workers=0, shuffle_seed=0)
-    base.update(kw)
-    return SimpleNamespace(**base)
-
-
 def test_source_on_a_tiny_m3ed_file(tmp_path):
     pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
-    from test_data_readers import write_tiny_m3ed
+    from conftest import write_tiny_m3ed
 
     write_tiny_m3ed(tmp_path)
-    test = SampleSource(_cfg(tmp_path), "test")
+    test = SampleSource(data_config(tmp_path), "test")
     assert len(test) == 6 and test.perturbations.shape == (6, 6)
     assert (tmp_path / "tiny_left_init_poses_seed0_5.00_0.50.csv").exists()
     s = test.sample(0)
@@ -229,41 +219,30 @@ def test_source_on_a_tiny_m3ed_file(tmp_path):
     assert int(s["pose_index"]) == 2 and int(s["n_events"]) > 0 and not s["events_empty"]
     # test samples are centred and unaugmented: intrinsics = calib minus (8, 8)
     np.testing.assert_allclose(s["intrinsics"], [50, 51, 24, 16])
-    train = SampleSource(_cfg(tmp_path), "train")
+    train = SampleSource(data_config(tmp_path), "train")
     assert len(train) == 12
     a, b = train.sample(3, epoch=1), train.sample(3, epoch=1)
     assert all(np.array_equal(a[k], b[k]) for k in a)
     c = train.sample(3, epoch=2)
     assert not np.array_equal(a["perturbation"], c["perturbation"])
-    # data.small_offset_p reaches the training perturbations: with p = 1 every one is shrunk
-    from evloc_jax.geometry.se3 import transform_to_params
-
-    small = SampleSource(_cfg(tmp_path, small_offset_p=1.0, augment=False), "train")
-    full = SampleSource(_cfg(tmp_path, augment=False), "train")
-    norm = [[np.abs(np.asarray(transform_to_params(src.sample(k, epoch=e)["perturbation"])) / BOX).max()
-             for k in range(12) for e in range(3)] for src in (small, full)]
-    assert np.mean(norm[0]) < 0.75 * np.mean(norm[1]), norm
-    # data.target_out_of_view reaches the training targets only: more supervised pixels there,
-    # the same ones where both are supervised, and test samples keep method.md §6's target
-    wide = SampleSource(_cfg(tmp_path, target_out_of_view=True, augment=False), "train")
-    added = 0
-    for k in range(12):
-        a, b = full.sample(k, epoch=0), wide.sample(k, epoch=0)
-        assert (a["mask"] <= b["mask"]).all()
-        np.testing.assert_array_equal(a["flow"][a["mask"]], b["flow"][a["mask"]])
-        added += int(b["mask"].sum() - a["mask"].sum())
-    assert added > 0
-    wide_test = SampleSource(_cfg(tmp_path, target_out_of_view=True), "test")
-    np.testing.assert_array_equal(wide_test.sample(0)["mask"], s["mask"])
+    # validation: a share of the training sequence, held out of training, with its own
+    # seeded perturbations (never written to a file), the same on every read
+    held = data_config(tmp_path, val_share=0.34)
+    val, rest = SampleSource(held, "val"), SampleSource(held, "train")
+    assert [i.index for i in val.ids] == [5, 6, 7] and len(rest) == 2 * 3
+    assert val.sample(1)["perturbation"].tolist() == SampleSource(held, "val").sample(1)["perturbation"].tolist()
+    assert not np.allclose(val.perturbations, test.perturbations[:3])
+    with pytest.raises(ValueError, match="no validation split"):
+        SampleSource(data_config(tmp_path), "val")
 
 
 def test_source_through_the_loader_and_empty_windows(tmp_path):
     pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
     from evloc_jax.data.pipeline import Loader
-    from test_data_readers import write_tiny_m3ed
+    from conftest import write_tiny_m3ed
 
     write_tiny_m3ed(tmp_path, n_events=3)  # 3 events in 1 s: most windows are empty
-    src = SampleSource(_cfg(tmp_path, train_cameras=("left",)), "train")
+    src = SampleSource(data_config(tmp_path, train_cameras=("left",)), "train")
     inline = [next(Loader(src, 2, seed=4))]
     lo = Loader(src, 2, seed=4)
     ref = [next(lo) for _ in range(3)]
@@ -280,7 +259,7 @@ def test_source_through_the_loader_and_empty_windows(tmp_path):
         assert not b["events"][b["events_empty"]].any()
     from evloc_jax.data.samples import make_loader
 
-    test = make_loader(_cfg(tmp_path, batch_size=4), "test")
+    test = make_loader(data_config(tmp_path, batch_size=4), "test")
     batches = list(test.epoch_batches())  # 6 test samples -> 2 batches, the last one padded
     assert [b["batch_valid"].tolist() for b in batches] == [[True] * 4, [True, True, False, False]]
     np.testing.assert_array_equal(np.concatenate([b["sample_id"] for b in batches])[:6], np.arange(6))
@@ -288,14 +267,14 @@ def test_source_through_the_loader_and_empty_windows(tmp_path):
 
 def test_source_on_a_tiny_mvsec_file(tmp_path):
     pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
-    from test_data_readers import KALIBR, write_tiny_mvsec
+    from conftest import KALIBR, write_tiny_mvsec
 
     d = write_tiny_mvsec(tmp_path)
     M = d["T_cam_lidar"]
     rows = "\n".join(f"  - [{', '.join(str(float(v)) for v in r)}]" for r in M)
     (tmp_path / "fly_calib.yaml").write_text(KALIBR.split("  T_cam0_lidar:")[0]
                                              + "  T_cam0_lidar:\n" + rows + "\n")
-    cfg = _cfg(tmp_path, dataset="mvsec", train_sequences=("fly",), train_cameras=("left",),
+    cfg = data_config(tmp_path, dataset="mvsec", train_sequences=("fly",), train_cameras=("left",),
                test_sequence="fly", margin=1, crop=(240, 320), representation="count")
     src = SampleSource(cfg, "test")
     assert len(src) == 4

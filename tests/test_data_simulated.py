@@ -8,6 +8,7 @@ import pytest
 
 from evloc_jax.data.m3ed import M3EDSequence
 from evloc_jax.data.pcd import read_pcd
+from conftest import data_config
 
 pytestmark = pytest.mark.slow  # the simulation takes ~10-25 s on the shared CPU
 
@@ -58,10 +59,9 @@ def test_simulated_samples(sim_root):
     pytest.importorskip("evloc_jax.events.windows", reason="the events package is not merged yet")
     from types import SimpleNamespace
 
-    from test_data_samples import _cfg
     from evloc_jax.data.samples import SampleSource
 
-    cfg = _cfg(sim_root, train_sequences=("sim",), test_sequence="sim", representation="ts",
+    cfg = data_config(sim_root, train_sequences=("sim",), test_sequence="sim", representation="ts",
                crop=(40, 56), margin=1)
     test = SampleSource(cfg, "test")
     s = test.sample(0)

@@ -7,15 +7,14 @@ from __future__ import annotations
 import csv
 import json
 
-import numpy as np
 import pytest
 
-from test_evaluate import MODEL, random_checkpoint, write_toml  # tests/ is on sys.path (rootdir)
+from conftest import MODEL, random_checkpoint, write_toml
 
 
 def test_demo_help_and_missing_checkpoint(tmp_path, capsys):
-    from evloc_jax import demo
     from evloc_jax.cli import main
+    from evloc_jax.commands import demo
 
     with pytest.raises(SystemExit) as exc:
         main(["demo", "--help"])
@@ -29,20 +28,12 @@ def test_demo_help_and_missing_checkpoint(tmp_path, capsys):
     assert not (tmp_path / "o").exists()  # nothing simulated before the checkpoint is checked
 
 
-def count_frame(window, representation, height, width):
-    """Stand-in for data.samples.event_frame while the events package is not there: normalised
-    per-polarity event counts (method.md §3's normalisation), written in plain numpy."""
-    frame = np.zeros((height, width, 2), np.float32)
-    np.add.at(frame, (np.asarray(window.y), np.asarray(window.x), np.asarray(window.p, np.int64)), 1.0)
-    return (frame / frame.max() if frame.max() > 0 else frame), len(window.t) == 0
-
-
 def run_demo(tmp_path, capsys):
     from evloc_jax.cli import main
     from evloc_jax.config import load_config
 
     cfg_path = write_toml(tmp_path / "demo_tiny.toml", {
-        "data": {"crop": [48, 64], "batch_size": 2}, "model": MODEL, "eval": {"iters": 2}})
+        "data": {"crop": [48, 64], "batch_size": 2}, "model": MODEL, "localize": {"iters": 2}})
     cfg = load_config(cfg_path)
     random_checkpoint(cfg, tmp_path / "run", seed=1)
     out = tmp_path / "demo_out"
@@ -75,14 +66,24 @@ def check_outputs(out, text):
         assert img.ndim == 3 and min(img.shape[:2]) > 100
 
 
-def test_demo_end_to_end_with_a_tiny_network(tmp_path, capsys, monkeypatch):
-    """The demo path; the event frames come from the count stand-in unless the events package
-    is installed (then its own representation is used)."""
-    import importlib.util
-
-    from evloc_jax.data import samples
-
-    if importlib.util.find_spec("evloc_jax.events.registry") is None:
-        monkeypatch.setattr(samples, "event_frame", count_frame)
+def test_demo_end_to_end_with_a_tiny_network(tmp_path, capsys):
     out, text, _ = run_demo(tmp_path, capsys)
     check_outputs(out, text)
+    # the demo is `evloc evaluate` on the sequence it simulated: the same poses, sample by sample
+    from evloc_jax.cli import main
+
+    data = out / "data"
+    overrides = [f"data.root='{data}'", "data.test_sequence='demo_heldout'",
+                 f"data.test_perturbations='{data / 'demo_heldout_seed9_perturbations.csv'}'",
+                 "data.margin=3", "data.val_sequence=''", "data.val_share=0.0"]
+    again = tmp_path / "again"
+    assert main(["evaluate", "--config", str(tmp_path / "demo_tiny.toml"), "--ckpt",
+                 str(tmp_path / "run"), "--out", str(again), "--overlays", "0", "--no-progress",
+                 *[x for o in overrides for x in ("--set", o)]]) == 0
+    capsys.readouterr()
+    rows = [list(csv.DictReader(open(d / "samples.csv"))) for d in (out, again)]
+    est = [f"est_{c}" for c in ("tx", "ty", "tz", "rx", "ry", "rz")]
+    assert len(rows[0]) == len(rows[1]) == 15
+    for a, b in zip(*rows):
+        assert [a[c] for c in est + ["status", "ref_t_cm"]] == [b[c] for c in est + ["status", "ref_t_cm"]]
+    assert any(float(r["est_tx"]) != 0.0 for r in rows[0])  # not a comparison of identities

@@ -306,39 +306,40 @@ def test_edge_alignment_options_and_config_errors():
         EdgeAlignment(variation=0.5)
     with pytest.raises(ValueError, match="refine_poses"):
         refine_poses(np.eye(4)[None], [], np.zeros((1, 4, 4, 2)), np.ones((1, 4)), EdgeAlignment())
-    for key, value in [("eval.edge_align_px", "[]"), ("eval.edge_align_px", "[8, -1]"),
-                       ("eval.edge_align_steps", "0"), ("eval.edge_cell", "0.0"),
-                       ("eval.edge_variation", "0.4")]:
-        with pytest.raises(ValueError, match=key.split(".")[1]):
+    for key, value in [("edge_align.px", "[]"), ("edge_align.px", "[8, -1]"),
+                       ("edge_align.steps", "0"), ("edge_align.cell", "0.0"),
+                       ("edge_align.variation", "0.4"), ("edge_align.min_points", "0")]:
+        with pytest.raises(ValueError, match=key) as err:
             load_config(CONFIG, [f"{key}={value}"])
+        assert str(CONFIG) in str(err.value)
 
 
 @pytest.mark.slow
 def test_evaluate_with_edge_alignment_on_a_simulated_sequence(tmp_path):
-    """``eval.edge_align`` in ``evaluate`` on the simulator's events (SMALL_SENSOR, plain faces):
+    """``localize.edge_align`` in ``evaluate`` on the simulator's events (SMALL_SENSOR, plain faces):
     a flow predictor that moves every depth pixel only 60 % of the way leaves ~40 % of each
     perturbation after PnP (median ~2 deg here); aligning the map's edges with the events lowers
     the median rotation error (to ~1.6 deg in this scene: the gain depends on the scene, see
     docs/results.md). The PnP columns equal a run without the alignment."""
     import dataclasses
 
-    from test_evaluate import dense_oracle, write_toml
+    from conftest import dense_oracle, write_toml
 
     from evloc_jax.config import load_config
     from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
     from evloc_jax.data.synthetic.presets import SMALL_SENSOR
-    from evloc_jax.pose.evaluate import evaluate
+    from evloc_jax.evaluation import evaluate
 
     sim = SimulationConfig(**SMALL_SENSOR, duration=1.5, right_camera=False)
     simulate_sequence(tmp_path / "data", "edges", sim, seed=7)
     data = {"root": str(tmp_path / "data"), "train_sequences": ["edges"], "test_sequence": "edges",
             "margin": 3, "crop": [H, W], "representation": "ts", "batch_size": 4,
             "test_perturbations": str(tmp_path / "perturbations.csv")}
-    cfg = load_config(write_toml(tmp_path / "c.toml", {"data": data, "eval": {"iters": 1}}))
+    cfg = load_config(write_toml(tmp_path / "c.toml", {"data": data, "localize": {"iters": 1}}))
     oracle = dense_oracle(cfg.data.max_depth)
     predict = lambda batch: 0.6 * oracle(batch)  # noqa: E731
     plain = evaluate(cfg, predict, overlays=0, progress=False)
-    aligned_cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, edge_align=True))
+    aligned_cfg = dataclasses.replace(cfg, localize=dataclasses.replace(cfg.localize, edge_align=True))
     aligned = evaluate(aligned_cfg, predict, overlays=0, progress=False)
     p, a = plain.records, aligned.records
     assert len(a["id"]) >= 20 and aligned.summary["outliers"] == 0

@@ -1,4 +1,4 @@
-"""Evaluation (pose.evaluate, report, plots, weights) and the `evloc evaluate` / `evloc localize`
+"""Evaluation (evaluation.harness, report, plots; weights) and the `evloc evaluate` / `evloc localize`
 commands, on a tiny simulated sequence (64 x 48 pixels, 11 poses, 7 test samples).
 
 Event frames are written to the cache (random frames): the flow predictors used here either
@@ -14,28 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import angle_deg, dense_oracle, MODEL, perturbation_matrices, random_checkpoint, write_toml
 
 W, H, NAME = 64, 48, "tiny_eval"
-MODEL = {"feature_dim": 32, "hidden_dim": 16, "context_dim": 16, "corr_levels": 2, "corr_radius": 2}
-
-
-def toml_value(v):
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(toml_value(x) for x in v) + "]"
-    return repr(v)
-
-
-def write_toml(path: Path, sections: dict) -> Path:
-    lines = []
-    for name, values in sections.items():
-        lines.append(f"[{name}]")
-        lines += [f"{k} = {toml_value(v)}" for k, v in values.items()]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -55,44 +36,13 @@ def tiny_set(tmp_path_factory):
     data = {"root": str(root / "data"), "train_sequences": [NAME], "test_sequence": NAME,
             "margin": 2, "crop": [H, W], "cache_dir": str(root / "cache"),
             "test_perturbations": str(root / "perturbations.csv"), "batch_size": 1}
-    path = write_toml(root / "tiny.toml", {"data": data, "model": MODEL,
-                                           "eval": {"iters": 2, "out_dir": str(root / "results")}})
+    path = write_toml(root / "tiny.toml", {"data": data, "model": MODEL, "localize": {"iters": 2},
+                                           "eval": {"out_dir": str(root / "results")}})
     return {"root": root, "toml": path, "cfg": load_config(path), "data": data}
 
 
-def dense_oracle(max_depth: float):
-    """Flow of every depth pixel to where its 3D point lands under the true perturbation S,
-    written in plain numpy (method.md §5: x_true = S X_init), + 0.5 px so that the truncation of
-    method.md §10 rounds to the nearest pixel instead of biasing by half a pixel."""
-
-    def predict(batch):
-        out = np.zeros(batch["flow"].shape, np.float32)
-        for j in range(len(out)):
-            fx, fy, cx, cy = batch["intrinsics"][j].astype(np.float64)
-            z = batch["depth"][j, ..., 0].astype(np.float64) * max_depth
-            v, u = np.nonzero(z > 0)
-            X = np.stack([(u - cx) / fx * z[v, u], (v - cy) / fy * z[v, u], z[v, u]], -1)
-            S = batch["perturbation"][j].astype(np.float64)
-            Y = X @ S[:3, :3].T + S[:3, 3]
-            out[j, v, u, 0] = fx * Y[:, 0] / Y[:, 2] + cx - u + 0.5
-            out[j, v, u, 1] = fy * Y[:, 1] / Y[:, 2] + cy - v + 0.5
-        return out
-
-    return predict
-
-
-def angle_deg(R):
-    return np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
-
-
-def perturbation_matrices(path):
-    from evloc_jax.geometry.se3 import params_to_transform, read_perturbations
-
-    return np.asarray(params_to_transform(np.asarray(read_perturbations(path), np.float32)), np.float64)
-
-
 def test_oracle_flow_gives_near_zero_errors_and_writes_outputs(tiny_set, tmp_path):
-    from evloc_jax.pose.evaluate import evaluate
+    from evloc_jax.evaluation import evaluate
 
     cfg = tiny_set["cfg"]
     res = evaluate(cfg, dense_oracle(cfg.data.max_depth), out_dir=tmp_path, overlays=2, progress=False)
@@ -125,19 +75,19 @@ def test_oracle_flow_gives_near_zero_errors_and_writes_outputs(tiny_set, tmp_pat
 
 
 def test_more_passes_refine_a_shrunk_flow(tiny_set):
-    """eval.passes: a predictor that moves every pixel only half way (0.5 x the oracle's flow)
+    """localize.passes: a predictor that moves every pixel only half way (0.5 x the oracle's flow)
     leaves about half of the perturbation after one PnP; each further pass (the map projected
     at the estimate, the flow predicted again) removes about half of what is left. With the
     exact oracle a second pass stays exact (a wrong composition would undo the first pass)."""
     import dataclasses
 
-    from evloc_jax.pose.evaluate import evaluate
+    from evloc_jax.evaluation import evaluate
 
     cfg = tiny_set["cfg"]
     oracle = dense_oracle(cfg.data.max_depth)
     medians = []
     for passes in (1, 2, 3):
-        c = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, passes=passes))
+        c = dataclasses.replace(cfg, localize=dataclasses.replace(cfg.localize, passes=passes))
         res = evaluate(c, lambda b: 0.5 * oracle(b), overlays=0, progress=False)
         assert res.summary["outliers"] == 0
         medians.append((res.summary["refined"]["t_median_cm"], res.summary["refined"]["r_median_deg"]))
@@ -145,19 +95,18 @@ def test_more_passes_refine_a_shrunk_flow(tiny_set):
     assert medians[0][0] < 0.7 * init["t_median_cm"] and medians[0][1] < 0.7 * init["r_median_deg"]
     for before, after in zip(medians, medians[1:]):
         assert after[0] < 0.7 * before[0] and after[1] < 0.7 * before[1], medians
-    c = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, passes=2))
+    c = dataclasses.replace(cfg, localize=dataclasses.replace(cfg.localize, passes=2))
     res = evaluate(c, oracle, overlays=0, progress=False)
     assert res.records["ref_t_cm"].max() < 1.0 and res.records["ref_r_deg"].max() < 0.3
-    with pytest.raises(ValueError, match="eval.passes"):
-        evaluate(dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, passes=0)), oracle,
-                 overlays=0, progress=False)
+    with pytest.raises(ValueError, match="localize.passes"):
+        dataclasses.replace(cfg.localize, passes=0)
 
 
 def test_target_flow_oracle_epe_f1_and_limit(tiny_set):
     """The target flow itself scores EPE 0 / F1 0; a zero flow scores the mean target magnitude
     over the masked pixels (numpy, pixel-weighted), and F1 = share of pixels with |target| > 3."""
     from evloc_jax.data.samples import SampleSource
-    from evloc_jax.pose.evaluate import evaluate
+    from evloc_jax.evaluation import evaluate
 
     cfg = tiny_set["cfg"]
     source = SampleSource(cfg.data, "test")
@@ -166,7 +115,7 @@ def test_target_flow_oracle_epe_f1_and_limit(tiny_set):
     assert exact.summary["epe_px"] == 0.0 and exact.summary["f1_percent"] == 0.0
     zero = evaluate(cfg, lambda b: np.zeros_like(b["flow"]), limit=3, overlays=0, progress=False,
                     source=source)
-    mags, over3 = [], []
+    mags = []
     for k in range(3):
         smp = source.sample(k)
         m = np.linalg.norm(smp["flow"].astype(np.float64), axis=-1)[smp["mask"]]
@@ -184,7 +133,7 @@ def test_reference_metric_and_empty_views(tiny_set, tmp_path):
     import dataclasses
 
     from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
-    from evloc_jax.pose.evaluate import evaluate
+    from evloc_jax.evaluation import evaluate
 
     cfg = tiny_set["cfg"]
     params = np.asarray(read_perturbations(tiny_set["data"]["test_perturbations"]))
@@ -209,48 +158,29 @@ def test_reference_metric_and_empty_views(tiny_set, tmp_path):
     np.testing.assert_allclose(ref.records["init_t_cm"], ex.records["init_t_cm"], rtol=1e-5)
 
 
-def test_refined_depth_is_the_true_view_for_a_perfect_estimate(tiny_set):
-    """method.md §5 direction: with S_est = S the refined view is the true one, with S_est = I it is the
-    initial view, i.e. the sample's depth input (computed by data/geometry independently)."""
+def test_the_pipeline_projects_the_samples_depth_input_and_the_true_view(tiny_set):
+    """method.md §5 direction: the initial view of the local map, projected by the pipeline, is
+    the sample's depth input bit for bit (data and the pipeline agree); seen from S it is the
+    true view (the map in the true camera frame, projected directly)."""
     from evloc_jax.data.samples import SampleSource
-    from evloc_jax.pose.evaluate import local_map, refined_and_true_depth
+    from evloc_jax.evaluation.harness import local_map
+    from evloc_jax.geometry.flow_target import initial_view
+    from evloc_jax.pose.localize import depth_inputs
 
     cfg = tiny_set["cfg"]
     source = SampleSource(cfg.data, "test")
-    smp = source.sample(0)
-    points = local_map(source, source.ids[0])
-    S = smp["perturbation"].astype(np.float64)
-    d_init_view, d_true = refined_and_true_depth(points, S, np.eye(4), smp["intrinsics"], H, W, cfg.data)
-    depth_input = smp["depth"][..., 0] * cfg.data.max_depth
-    assert (depth_input > 0).sum() > 100
-    same = np.isclose(d_init_view, depth_input, atol=1e-3)
-    assert same.mean() > 0.99
-    d_ref, d_true2 = refined_and_true_depth(points, S, S, smp["intrinsics"], H, W, cfg.data)
-    np.testing.assert_array_equal(d_true, d_true2)
-    assert np.isclose(d_ref, d_true, atol=1e-3).mean() > 0.99
-    assert not np.isclose(d_init_view, d_true, atol=1e-3).mean() > 0.9  # the poses do differ
-
-
-def random_checkpoint(cfg, directory: Path, seed: int = 0):
-    """An orbax checkpoint (training.checkpoint layout) of a tiny randomly initialised network
-    (models.init_variables draws on the host: no compiled init)."""
-    import jax
-    import jax.numpy as jnp
-    import optax
-
-    from evloc_jax.config import model_config
-    from evloc_jax.models import EventDepthRAFT, init_variables
-    from evloc_jax.training.checkpoint import Checkpointer
-    from evloc_jax.training.state import TrainState
-
-    model = EventDepthRAFT(model_config(cfg))
-    variables = init_variables(model, jax.random.PRNGKey(seed))
-    tx = optax.sgd(1e-3)
-    state = TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
-                       batch_stats=variables["batch_stats"], opt_state=tx.init(variables["params"]),
-                       rng=jnp.zeros(2, jnp.uint32), tx=tx)
-    Checkpointer(directory / "checkpoints").save(state, config=cfg)
-    return model, variables
+    for k in range(3):
+        smp = source.sample(k)
+        points = local_map(source, source.ids[k])
+        S = smp["perturbation"].astype(np.float64)
+        maps = [np.asarray(initial_view(points, S))] * 2
+        intr = np.tile(smp["intrinsics"], (2, 1))
+        views = depth_inputs(maps, np.stack([np.eye(4), S]), intr, H, W)
+        np.testing.assert_array_equal(views[0], smp["depth"])
+        assert (smp["depth"] > 0).sum() > 100
+        true_view = depth_inputs([points], np.eye(4)[None], intr[:1], H, W)[0]
+        assert np.isclose(views[1], true_view, atol=1e-4).mean() > 0.99
+        assert not np.isclose(views[0], views[1], atol=1e-4).mean() > 0.9  # the poses do differ
 
 
 @pytest.fixture(scope="module")
@@ -263,9 +193,8 @@ def tiny_ckpt(tiny_set):
 def test_load_model_orbax_and_pth(tiny_set, tiny_ckpt, tmp_path):
     import jax
 
-    from evloc_jax.config import model_config
     from evloc_jax.models import release
-    from evloc_jax.pose.weights import checkpoint_config, load_model
+    from evloc_jax.weights import checkpoint_config, load_model
 
     path, _, variables = tiny_ckpt
     cfg = tiny_set["cfg"]
@@ -278,7 +207,7 @@ def test_load_model_orbax_and_pth(tiny_set, tiny_ckpt, tmp_path):
             _, v = load_model(where, c)
             assert same(v, variables)
     pth = tmp_path / "tiny.pth"
-    release.export(pth, variables, model_config(cfg))
+    release.export(pth, variables, cfg.model)
     model, v = load_model(pth, cfg)
     assert model.config.feature_dim == 32 and model.config.corr_radius == 2 and same(v, variables)
     with pytest.raises(FileNotFoundError, match="no best/ or latest/"):
@@ -287,7 +216,7 @@ def test_load_model_orbax_and_pth(tiny_set, tiny_ckpt, tmp_path):
 
 def test_the_config_of_a_pth_is_the_toml_beside_it(tmp_path):
     from evloc_jax.config import Config
-    from evloc_jax.pose.weights import config_beside, resolve_config
+    from evloc_jax.weights import config_beside, resolve_config
 
     pth = tmp_path / "net.pth"
     pth.write_bytes(b"weights")
@@ -302,33 +231,6 @@ def test_the_config_of_a_pth_is_the_toml_beside_it(tmp_path):
     (tmp_path / "run.toml").write_text("")
     (tmp_path / "run").mkdir()
     assert config_beside(tmp_path / "run") is None  # a run folder has its config inside
-
-
-def test_average_weights_script(tiny_set, tmp_path):
-    """experiments/average_weights.py on two checkpoints: the .pth holds their mean."""
-    import subprocess
-    import sys
-
-    import jax
-
-    from evloc_jax.pose.weights import load_model
-
-    cfg = tiny_set["cfg"]
-    runs = [tmp_path / f"run{k}" for k in range(2)]
-    trees = [random_checkpoint(cfg, r, seed=k)[1] for k, r in enumerate(runs)]
-    out = tmp_path / "avg" / "mean.pth"
-    script = Path(__file__).resolve().parents[1] / "experiments" / "average_weights.py"
-    args = [sys.executable, str(script), "--config", str(tiny_set["toml"]), "--out", str(out)]
-    done = subprocess.run(args + [str(runs[0]), str(runs[1] / "checkpoints" / "latest")],
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    assert out.with_suffix(".toml").read_text() == Path(tiny_set["toml"]).read_text()
-    _, v = load_model(out, cfg)
-    want = jax.tree.map(lambda a, b: (np.asarray(a, np.float64) + np.asarray(b)) / 2, *trees)
-    jax.tree.map(lambda g, w: np.testing.assert_allclose(np.asarray(g), w, rtol=1e-5, atol=1e-6),
-                 v, want)
-    bad = subprocess.run(args + [str(runs[0])], capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2 and "two or more" in bad.stderr
 
 
 def test_evaluate_command_with_a_tiny_network(tiny_set, tiny_ckpt, tmp_path, capsys):
@@ -378,7 +280,7 @@ def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
     np.savetxt(tmp_path / "pose.txt", T_world_init)
     intr = ",".join(str(v) for v in calib.intrinsics)
     common = ["localize", "--frame", str(tmp_path / "frame.npy"), "--intrinsics", intr,
-              "--ckpt", str(path), "--iters", "2"]
+              "--ckpt", str(path)]
     rc = main(common + ["--map", str(tmp_path / "map_world.npy"), "--pose", str(tmp_path / "pose.txt"),
                         "--out", str(tmp_path / "a.json")])
     assert rc == 0, capsys.readouterr().err
@@ -397,12 +299,12 @@ def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
     t_end = int(seq.ts[4])
     np.savez(tmp_path / "ev.npz", x=win.x, y=win.y, t=win.t, p=win.p, height=H, width=W)
     rc = main(["localize", "--events", str(tmp_path / "ev.npz"), "--t-end", str(t_end), "--intrinsics", intr,
-               "--map", str(tmp_path / "map_cam.npy"), "--ckpt", str(path), "--iters", "2",
+               "--map", str(tmp_path / "map_cam.npy"), "--ckpt", str(path),
                "--out", str(tmp_path / "c.json")])
     assert rc == 0, capsys.readouterr().err
     h5 = Path(tiny_set["data"]["root"]) / f"{NAME}_data.h5"
     rc = main(["localize", "--h5", str(h5), "--t-end", str(t_end), "--map", str(tmp_path / "map_cam.npy"),
-               "--ckpt", str(path), "--iters", "2", "--out", str(tmp_path / "d.json")])
+               "--ckpt", str(path), "--out", str(tmp_path / "d.json")])
     assert rc == 0, capsys.readouterr().err
     c, d = (json.loads((tmp_path / f).read_text()) for f in ("c.json", "d.json"))
     assert c["window"]["events"] == d["window"]["events"] == len(win.t) > 0
@@ -414,8 +316,8 @@ def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
     assert "--intrinsics" in capsys.readouterr().err
     assert main(common + ["--map", str(tmp_path / "map_cam.npy"), "--crop", "96,64"]) == 2
     assert "larger than" in capsys.readouterr().err
-    # eval.edge_align: the PnP estimate is kept beside the aligned one, both rigid
-    toml = Path(tiny_set["toml"]).read_text().replace("[eval]\n", "[eval]\nedge_align = true\n")
+    # localize.edge_align: the PnP estimate is kept beside the aligned one, both rigid
+    toml = Path(tiny_set["toml"]).read_text().replace("[localize]\n", "[localize]\nedge_align = true\n")
     (tmp_path / "edges.toml").write_text(toml)
     rc = main(common + ["--map", str(tmp_path / "map_cam.npy"), "--config", str(tmp_path / "edges.toml"),
                         "--out", str(tmp_path / "e.json")])
@@ -425,42 +327,11 @@ def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
     np.testing.assert_allclose(np.asarray(e["S_init_to_pnp"]), S, atol=1e-4)  # the same PnP as b
     R = np.asarray(e["S_init_to_refined"])[:3, :3]
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
-    assert not b["edge_aligned"] and "S_init_to_pnp" not in b
-
-
-def test_eval_crop_tests_on_a_wider_view_than_training(tiny_set):
-    """eval.crop replaces data.crop for the pose evaluation only: the predictor sees the wider
-    centred crop, and the oracle is still exact there (the crop's intrinsics follow the crop)."""
-    import dataclasses
-
-    from evloc_jax.config import config_from_dict, evaluation_config
-    from evloc_jax.pose.evaluate import evaluate
-
-    cfg = tiny_set["cfg"]
-    small = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, crop=(H - 16, W - 16)))
-    oracle, seen = dense_oracle(cfg.data.max_depth), []
-
-    def predict(batch):
-        seen.append(batch["depth"].shape[1:3])
-        return oracle(batch)
-
-    evaluate(small, predict, overlays=0, progress=False, limit=2)
-    assert set(seen) == {(H - 16, W - 16)}
-    wide = dataclasses.replace(small, eval=dataclasses.replace(small.eval, crop=(H, W)))
-    assert evaluation_config(wide).data.crop == (H, W) and evaluation_config(small) is small
-    seen.clear()
-    res = evaluate(wide, predict, overlays=0, progress=False)
-    assert set(seen) == {(H, W)}
-    assert res.records["ref_t_cm"].max() < 1.0 and res.records["ref_r_deg"].max() < 0.3
-    with pytest.raises(ValueError, match=r"eval.crop = \[30, 40\] must be"):
-        config_from_dict({"eval": {"crop": [30, 40]}})
-    with pytest.raises(ValueError, match="the OAM's FC layer fixes the input size"):
-        config_from_dict({"data": {"crop": [64, 96]}, "model": {"oam": True},
-                          "eval": {"crop": [64, 128]}})
+    assert not b["edge_aligned"] and b["S_init_to_pnp"] == b["S_init_to_refined"]
 
 
 def test_memoised_predicts_once_per_input_and_tells_inputs_apart():
-    from evloc_jax.pose.evaluate import memoised
+    from evloc_jax.evaluation import memoised
 
     calls = []
 
@@ -483,26 +354,71 @@ def test_memoised_predicts_once_per_input_and_tells_inputs_apart():
     assert len(calls) == 5  # remembered
 
 
-def test_pnp_uses_only_the_kept_pixels(tiny_set):
-    """A ``Prediction`` whose flow is the oracle's on the kept pixels and a rigid 6 px shift
-    elsewhere: PnP on the kept pixels recovers the pose; the same flow without ``keep`` does not.
-    The flow metrics still cover every supervised pixel (the shift shows in the EPE)."""
-    from evloc_jax.pose.evaluate import Prediction, evaluate
+def test_library_localize_evaluate_and_the_command_give_the_same_pose(tiny_set, tiny_ckpt, tmp_path,
+                                                                      capsys):
+    """One pipeline: ``pose.localize.localize`` on a sample's event frame and initial-view map,
+    ``evloc evaluate`` (its CSV, and ``evaluate``'s records) and ``evloc localize`` on the same
+    frame and map give the same pose, with two passes and the edge alignment on (so every step
+    of the pipeline is in the comparison)."""
+    import dataclasses
 
-    cfg = tiny_set["cfg"]
-    oracle = dense_oracle(cfg.data.max_depth)
+    from evloc_jax.cli import main
+    from evloc_jax.data.samples import SampleSource
+    from evloc_jax.evaluation import evaluate
+    from evloc_jax.evaluation.harness import local_map
+    from evloc_jax.geometry.flow_target import initial_view
+    from evloc_jax.geometry.se3 import params_to_transform
+    from evloc_jax.pose.localize import localize, network_predictor
 
-    def corrupted(batch):
-        flow = oracle(batch)
-        rows = np.arange(flow.shape[1])[None, :, None]
-        keep = (batch["depth"][..., 0] > 0) & (rows % 2 == 0)
-        flow = np.where(keep[..., None], flow, flow + np.float32([6.0, 0.0]))
-        return flow, keep
+    from evloc_jax.config import load_config
+    from evloc_jax.data import cache
 
-    kept = evaluate(cfg, lambda b: Prediction(*corrupted(b)), overlays=0, progress=False)
-    every = evaluate(cfg, lambda b: corrupted(b)[0], overlays=0, progress=False)
-    assert kept.records["success"].all()
-    assert kept.records["ref_t_cm"].max() < 1.0 and kept.records["ref_r_deg"].max() < 0.3
-    assert every.summary["refined"]["r_median_deg"] > 5 * kept.summary["refined"]["r_median_deg"]
-    np.testing.assert_allclose(kept.records["epe"], every.records["epe"])
-    assert kept.records["epe"].min() > 1.0
+    path, model, variables = tiny_ckpt
+    # sparse event frames (a tenth of the pixels), so that the edge alignment has edges to move to
+    rng = np.random.default_rng(1)
+    for i in range(11):
+        frame = rng.random((H, W, 2)).astype(np.float32) * (rng.random((H, W, 1)) < 0.1)
+        cache.save_atomic(cache.item_path(tmp_path / "cache", NAME, "left", "frames_tsts", i),
+                          frame / frame.max())
+    settings = ["localize.passes=2", "localize.edge_align=true",
+                f"data.cache_dir='{tmp_path / 'cache'}'"]
+    cfg = load_config(tiny_set["toml"], settings)
+    n = 3
+    res = evaluate(cfg, network_predictor(model, variables, cfg.localize.iters), limit=n,
+                   overlays=0, progress=False)
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--config", str(tiny_set["toml"]), "--ckpt", str(path), "--out",
+                 str(out), "--limit", str(n), "--overlays", "0", "--no-progress",
+                 *[x for s in settings for x in ("--set", s)]]) == 0
+    with open(out / "samples.csv") as f:
+        rows = list(csv.DictReader(f))
+    est_cols = ["est_tx", "est_ty", "est_tz", "est_rx", "est_ry", "est_rz"]
+    source = SampleSource(cfg.data, "test")
+    moved = aligned = 0
+    for k in range(n):
+        smp = source.sample(k)
+        points = np.asarray(initial_view(local_map(source, source.ids[k]), smp["perturbation"]))
+        d = cfg.data
+        S_lib, info = localize(smp["events"], points, smp["intrinsics"], model, variables,
+                               options=cfg.localize, edge=cfg.edge_align, max_depth=d.max_depth,
+                               kernel=d.occlusion_kernel, threshold=d.occlusion_threshold)
+        S_eval = np.asarray(params_to_transform(np.asarray(
+            [res.records[c][k] for c in est_cols], np.float32)), np.float64)
+        S_csv = np.asarray(params_to_transform(np.asarray(
+            [float(rows[k][c]) for c in est_cols], np.float32)), np.float64)
+        np.save(tmp_path / "frame.npy", smp["events"])
+        np.save(tmp_path / "map.npy", points)
+        intr = ",".join(str(float(v)) for v in smp["intrinsics"])  # the crop is the full image
+        assert main(["localize", "--frame", str(tmp_path / "frame.npy"), "--map",
+                     str(tmp_path / "map.npy"), "--intrinsics", intr, "--ckpt", str(path),
+                     "--out", str(tmp_path / "one.json"),
+                     *[x for s in settings for x in ("--set", s)]]) == 0
+        S_cmd = np.asarray(json.loads((tmp_path / "one.json").read_text())["S_init_to_refined"])
+        assert info["success"] == bool(res.records["success"][k]) and info["success"]
+        np.testing.assert_allclose(S_cmd, S_lib, atol=1e-9)
+        np.testing.assert_allclose(S_eval, S_lib, atol=2e-6)
+        np.testing.assert_allclose(S_csv, S_lib, atol=2e-5)
+        moved += not np.allclose(S_lib, np.eye(4), atol=1e-4)
+        aligned += not np.allclose(S_lib, info["S_pnp"], atol=1e-4)
+    assert moved > 0 and aligned > 0  # not identities, and the alignment moved some
+    capsys.readouterr()

@@ -72,51 +72,6 @@ def test_pure_translation_gives_the_analytic_flow():
     np.testing.assert_allclose(np.asarray(fl.flow)[expected], np.tile([du, dv], (expected.sum(), 1)), atol=1e-4)
 
 
-def test_out_of_view_keeps_the_flows_that_leave_the_image():
-    # The analytic case on a plane 8 px wider than the view on every side, so that every initial
-    # pixel holds a point: method.md §6 drops the pixels whose point leaves the true image (the last 5
-    # columns and 3 rows); out_of_view keeps them all, with the same flow, the floor of a
-    # projection outside the image.
-    Z, du, dv = 3.0, 5, 3
-    pts, valid, S = shifted_plane(Z, du, dv, margin=8)
-    spec = target_flow(pts, valid, S, INTR, H, W)
-    expected = np.zeros((H, W), bool)
-    expected[: H - dv, : W - du] = True
-    np.testing.assert_array_equal(spec.mask, expected)
-    for fn, atol in ((target_flow, 0.0), (target_flow_float, 1e-4)):
-        out = fn(pts, valid, S, INTR, H, W, out_of_view=True)
-        assert np.asarray(out.mask).all()
-        np.testing.assert_allclose(np.asarray(out.flow).reshape(-1, 2),
-                                   np.tile([du, dv], (H * W, 1)), atol=atol)
-        np.testing.assert_array_equal(out.depth, spec.depth)
-    # the other way (-5, -3): the points leave through the left and top, where the floor of a
-    # negative coordinate differs from truncation; a moved point keeps flow (-5, -3) exactly
-    _, _, S_back = shifted_plane(Z, -du, -dv, margin=8)
-    back = target_flow(pts, valid, S_back, INTR, H, W, out_of_view=True)
-    assert np.asarray(back.mask).all()
-    np.testing.assert_array_equal(np.asarray(back.flow).reshape(-1, 2), np.tile([-du, -dv], (H * W, 1)))
-
-
-def test_out_of_view_only_adds_pixels_and_keeps_occlusion():
-    pts = scene(3)
-    valid = np.ones(len(pts), bool)
-    S = np.asarray(se3.sample_perturbation(jax.random.PRNGKey(3), np.deg2rad(5.0), 0.4), np.float32)
-    spec = target_flow(pts, valid, S, INTR, H, W)
-    wide = target_flow(pts, valid, S, INTR, H, W, out_of_view=True)
-    m, mw = np.asarray(spec.mask), np.asarray(wide.mask)
-    assert (m <= mw).all() and mw.sum() > m.sum()
-    np.testing.assert_array_equal(np.asarray(wide.flow)[m], np.asarray(spec.flow)[m])
-    # every added pixel's point projects outside the true image (an occluded point stays out)
-    _, idx_init = visible_depth_map(
-        ((np.linalg.inv(S.astype(np.float64)) @ np.c_[pts, np.ones(len(pts))].T).T[:, :3]).astype(np.float32),
-        valid, INTR, H, W)
-    for r, c in zip(*np.nonzero(mw & ~m)):
-        x, y, z = pts[int(idx_init[r, c])].astype(np.float64)
-        u, v = INTR.fx * x / z + INTR.cx, INTR.fy * y / z + INTR.cy
-        assert z > 0 and not (0.1 <= u < W and 0.1 <= v < H)
-        assert tuple(np.asarray(wide.flow)[r, c]) == (np.floor(u) - c, np.floor(v) - r)
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_flow_agrees_with_per_point_projection(seed):
     pts = scene(seed)

@@ -399,35 +399,62 @@ class _StandIn(nn.Module):
         return _Out(flow_up, flow_up[-1, :, ::8, ::8] / 8, None)
 
 
+def points_of(depth, intr=INTR):
+    """(N, 3) points that project onto the centres of a depth map's non-empty pixels."""
+    fx, fy, cx, cy = intr
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float64)
+    return np.stack([(u + 0.5 - cx) / fx * z, (v + 0.5 - cy) / fy * z, z], -1).astype(np.float32)
+
+
 def test_localize_with_stand_in_network_recovers_pose():
+    from evloc_jax.pose.localize import NO_EVENTS, NO_MAP, LocalizeOptions
+
     rng = np.random.default_rng(11)
     S, depth, flow = synthetic_sample(rng)
     model = _StandIn(H, W, 2)
     variables = {"params": {"flow": jnp.asarray(flow)}}
     events = rng.random((H, W, 2)).astype(np.float32)
-    pose, info = localize(events, depth[..., None] / 10.0, INTR, model, variables, iters=3)
-    reference = pnp.solve_pnp(flow, depth, INTR)
-    assert info["success"] and info["num_matches"] == reference.num_matches
-    np.testing.assert_array_equal(info["flow"], flow * (depth[..., None] > 0))
+    options = LocalizeOptions(iters=3)
+    # the pipeline projects the map itself; with a 1-pixel occlusion kernel it gives the map back
+    pose, info = localize(events, points_of(depth), INTR, model, variables, options=options,
+                          kernel=1)
+    seen = info["depth"][..., 0] * 10.0
+    assert ((seen > 0) == (depth > 0)).mean() > 0.99
+    reference = pnp.solve_pnp(flow, seen, INTR)
+    assert info["success"] and info["status"] == "ok"
+    assert info["num_matches"] == reference.num_matches
+    np.testing.assert_array_equal(info["flow"], flow * (seen[..., None] > 0))
     np.testing.assert_allclose(pose, reference.pose, atol=1e-6)
+    np.testing.assert_array_equal(info["S_pnp"], pose)  # no edge alignment
     cm, deg = pose_error(pose, S)
     assert cm < 1.0 and deg < 0.1
-    # (H, W) depth input and a failing sample: an outlier, not an exception
-    pose, info = localize(events, np.zeros((H, W), np.float32), INTR, model, variables, iters=3)
-    assert not info["success"] and info["num_matches"] == 0
+    # honest outcomes: a map behind the camera, or a window without events, is a failure with
+    # its reason and keeps the initial pose, never a "success"
+    behind = points_of(depth) * np.float32([1, 1, -1])
+    pose, info = localize(events, behind, INTR, model, variables, options=options, kernel=1)
+    assert not info["success"] and info["status"] == NO_MAP and info["num_matches"] == 0
+    np.testing.assert_array_equal(pose, np.eye(4))
+    pose, info = localize(np.zeros_like(events), points_of(depth), INTR, model, variables,
+                          options=options, kernel=1)
+    assert not info["success"] and info["status"] == NO_EVENTS
     np.testing.assert_array_equal(pose, np.eye(4))
 
 
 def test_localize_rejects_bad_inputs():
     model = _StandIn(8, 16, 2)
     variables = {"params": {"flow": jnp.zeros((8, 16, 2))}}
-    good_e, good_d = np.zeros((8, 16, 2), np.float32), np.zeros((8, 16, 1), np.float32)
-    with pytest.raises(ValueError, match="depth_input"):
-        localize(good_e, np.zeros((8, 15, 1)), INTR, model, variables)
-    with pytest.raises(ValueError, match="event_frame"):
-        localize(good_e + 2.0, good_d, INTR, model, variables)
+    good_e, good_p = np.zeros((8, 16, 2), np.float32), np.ones((5, 3), np.float32)
+    with pytest.raises(ValueError, match="must be finite \\(N, 3\\) points"):
+        localize(good_e, np.zeros((5, 2)), INTR, model, variables)
+    with pytest.raises(ValueError, match="must be finite \\(N, 3\\) points"):
+        localize(good_e, good_p * np.nan, INTR, model, variables)
+    with pytest.raises(ValueError, match="event frames must be finite and normalised"):
+        localize(good_e + 2.0, good_p, INTR, model, variables)
     with pytest.raises(ValueError, match="max_depth"):
-        localize(good_e, good_d, INTR, model, variables, max_depth=0.0)
+        localize(good_e, good_p, INTR, model, variables, max_depth=0.0)
+    with pytest.raises(ValueError, match="intrinsics"):
+        localize(good_e, good_p, [1.0, 2.0], model, variables)
 
 
 def test_localize_with_tiny_event_depth_raft():
@@ -453,7 +480,10 @@ def test_localize_with_tiny_event_depth_raft():
         lambda path, s: (np.ones(s.shape, s.dtype) if "var" in jax.tree_util.keystr(path)
                          else (0.05 * rng.standard_normal(s.shape)).astype(s.dtype)), shapes)
     intr = [40.0, 40.0, w / 2, h / 2]
-    pose, info = localize(events, depth_in[..., None], intr, model, variables, iters=2)
+    from evloc_jax.pose.localize import LocalizeOptions
+
+    pose, info = localize(events, points_of(depth_in * 10.0, intr), intr, model, variables,
+                          options=LocalizeOptions(iters=2))
     assert info["flow"].shape == (h, w, 2) and info["flow"].dtype == np.float32
     assert np.all(np.isfinite(info["flow"])) and np.any(info["flow"] != 0)
     assert pose.shape == (4, 4) and pose.dtype == np.float64

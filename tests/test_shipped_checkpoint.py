@@ -12,8 +12,8 @@ import pytest
 
 
 def test_shipped_checkpoint_is_small_and_matches_its_config():
-    from evloc_jax.config import load_config, model_config
-    from evloc_jax.demo import DEFAULT_CKPT
+    from evloc_jax.commands.demo import DEFAULT_CKPT
+    from evloc_jax.config import load_config
     from evloc_jax.models import release
 
     assert DEFAULT_CKPT.is_file(), f"{DEFAULT_CKPT} is missing from the checkout"
@@ -27,7 +27,7 @@ def test_shipped_checkpoint_is_small_and_matches_its_config():
     n = sum(int(np.prod(v.shape)) for v in floats)
     assert 2e6 < n < 3e6  # 2.35 M parameters (docs/results.md)
     inferred = release.infer_config(state)
-    expected = model_config(cfg)
+    expected = cfg.model
     assert tuple(inferred.encoder_widths) == tuple(expected.encoder_widths)
     assert inferred.hidden_dim == expected.hidden_dim
     assert inferred.corr_levels == expected.corr_levels

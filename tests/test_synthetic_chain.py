@@ -3,6 +3,8 @@ whole-sensor config of the export is the committed config with one line changed.
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 from conftest import REPO_ROOT, import_experiment  # tests/ is on sys.path (rootdir)
 
@@ -36,7 +38,8 @@ def test_stage_overrides_load_as_config(chain, tmp_path):
     assert cfg.train.init_from == str(tmp_path / chain.STAGES[-2].name / "checkpoints" / "latest")
     # the model is the config's in every stage: the weights pass from stage to stage
     for stage in chain.STAGES:
-        assert load_config(config, stage.overrides(tmp_path)).model == base.model
+        model = load_config(config, stage.overrides(tmp_path)).model  # image_size follows the crop
+        assert dataclasses.replace(model, image_size=base.model.image_size) == base.model
 
 
 def test_whole_sensor_config_changes_only_the_crop(chain, tmp_path):

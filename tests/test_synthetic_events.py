@@ -1,7 +1,6 @@
 """The ESIM-style event camera: analytic ramps, refractory period, noise, and events on edges."""
 
 import numpy as np
-import pytest
 
 from evloc_jax.data.synthetic import SimulationConfig
 from evloc_jax.data.synthetic.events import EventCamera

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_training_support import StandIn, tiny_config
+from conftest import StandIn, tiny_config
 
 from evloc_jax.training.checkpoint import Checkpointer, CheckpointFallbackWarning, load_weights
 from evloc_jax.training.state import create_train_state

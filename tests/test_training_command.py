@@ -26,13 +26,13 @@ def test_train_on_simulated_sequences_then_resume(tmp_path, capsys):
     from evloc_jax.data.synthetic.config import SimulationConfig
     from evloc_jax.data.synthetic.simulate import simulate_sequence
 
-    sim = SimulationConfig(width=96, height=64, duration=0.6, right_camera=False, grayscale=True)
+    sim = SimulationConfig(width=96, height=64, duration=0.8, right_camera=False, grayscale=True)
     for i in (0, 1):
         simulate_sequence(tmp_path / "data", f"synthetic_{i}", sim, seed=i)
     # grayscale input: the path that needs no event representation
     args = ["train", "--config", CONFIG, "--set", f'data.root="{tmp_path / "data"}"',
             "--set", "data.margin=1", "--set", "data.representation=grayscale",
-            "--set", "model.event_channels=1", "--set", "train.epochs=2",
+            "--set", "train.epochs=2",
             "--workdir", str(tmp_path / "run"), "--no-progress"]
     assert main(args + ["--max-steps", "2"]) == 0
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]

@@ -3,7 +3,7 @@ import json
 import jax
 import numpy as np
 import pytest
-from test_training_support import ListIterator, StandIn, synthetic_batches, tiny_config
+from conftest import ListIterator, StandIn, synthetic_batches, tiny_config
 
 from evloc_jax.training.checkpoint import Checkpointer
 from evloc_jax.training.loop import TrainingDiverged, train_and_evaluate

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_training_support import StandIn, tiny_config
+from conftest import StandIn, tiny_config
 
 from evloc_jax.geometry.camera import Intrinsics
 from evloc_jax.geometry.flow_target import target_flow
@@ -56,18 +56,6 @@ def test_zero_aux_reproduces_the_batch_target(batch):
             # float flows: sub-pixel motion counts too, so the mask only grows; < 1 px apart
             assert np.asarray(mask[1])[batch["mask"]].all()
             assert np.abs(np.asarray(flow[2]) - batch["flow"])[batch["mask"]].max() < 1.0
-
-
-def test_out_of_view_reaches_the_oam_targets(batch):
-    """data.target_out_of_view: with zero aux, the OAM target is target_flow's out-of-view one."""
-    aux = jnp.zeros((1, 2, 6))
-    flow, mask = oam_targets(aux, batch, mode="stop", kernel=5, threshold=3.0, out_of_view=True)
-    for i in range(2):
-        t = target_flow(batch["points"][i], batch["valid"][i], batch["perturbation"][i],
-                        Intrinsics.from_array(batch["intrinsics"][i]), H, W, out_of_view=True)
-        np.testing.assert_array_equal(np.asarray(mask[0, i]), np.asarray(t.mask))
-        np.testing.assert_array_equal(np.asarray(flow[0, i]), np.asarray(t.flow))
-    assert np.asarray(mask[0]).sum() > batch["mask"].sum()  # the wall leaves the 16 x 24 view
 
 
 def test_aux_that_undoes_the_perturbation_gives_zero_flow(batch):

@@ -13,7 +13,7 @@ SCRIPT = textwrap.dedent("""
     import json, sys
     sys.path.insert(0, "tests")
     import jax, numpy as np, optax
-    from test_training_support import StandIn, synthetic_batches, tiny_config
+    from conftest import StandIn, synthetic_batches, tiny_config
     from evloc_jax.training import parallel
     from evloc_jax.training.state import create_train_state, seed_keys
     from evloc_jax.training.steps import eval_step_fn, select_batch, train_step_fn

@@ -6,7 +6,7 @@ Marked slow: compiling the full RAFT graph takes a minute on a busy 2-core machi
 import numpy as np
 import pytest
 
-from evloc_jax.config import config_from_dict, model_config
+from evloc_jax.config import config_from_dict
 from evloc_jax.training.state import create_train_state, seed_keys
 from evloc_jax.training.steps import make_eval_step, make_train_step
 
@@ -20,7 +20,7 @@ def tiny_raft_config():
         "model": {"feature_dim": 32, "hidden_dim": 16, "context_dim": 16, "corr_levels": 2,
                   "corr_radius": 2},
         "train": {"lr": 2e-3, "iters": 3, "schedule": "constant", "weight_decay": 0.0},
-        "eval": {"iters": 3},
+        "localize": {"iters": 3},
     }, "<tiny RAFT test config>")
 
 
@@ -40,7 +40,7 @@ def test_tiny_real_raft_overfits_two_samples():
     from evloc_jax.models import EventDepthRAFT
 
     cfg = tiny_raft_config()
-    model = EventDepthRAFT(model_config(cfg))
+    model = EventDepthRAFT(cfg.model)
     keys = seed_keys(cfg.seed)
     state = create_train_state(model, cfg, keys["init"], train_rng=keys["train"])
     step = make_train_step(model, cfg)

@@ -1,6 +1,6 @@
-"""``evloc preprocess --config F``: cache event frames and local maps of every sample.
+"""The cache of event frames and local maps of every sample (``evloc preprocess``).
 
-For each (sequence, camera) of the train and test splits of ``[data]``, every pose index of the
+For each (sequence, camera) of the train, validation and test splits of ``[data]``, every pose index of the
 split (margins excluded) gets ``frames_<representation>/<index>.npy`` ((H, W, C) float32,
 normalised) and ``local_map/<index>.npy`` ((N, 3) camera-frame points, float32 or float16) under
 ``cache_dir/<sequence>/<camera>/`` (layout: evloc_jax/data/cache.py). Existing files are skipped,
@@ -11,37 +11,28 @@ representation is jax.vmap-ed over it.
 
 from __future__ import annotations
 
-import argparse
-
-HELP = "cache event frames and local maps of the train/test samples (resumable)"
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, help="experiment TOML ([data] section)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set data.cache_dir=cache")
-    parser.add_argument("--split", choices=("train", "test", "all"), default="all")
-    parser.add_argument("--map-dtype", choices=("float32", "float16"), default="float32",
-                        help="dtype of cached local maps (float16 halves the disk, as the release)")
-    parser.add_argument("--chunk", type=int, default=8, help="event windows per batched call")
-    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
-
 
 def plan(cfg, split: str = "all") -> list[tuple[str, str, range]]:
-    """[(sequence, camera, pose indices)] to preprocess for ``split``."""
+    """[(sequence, camera, pose indices)] to preprocess for ``split`` ("train", "val", "test" or
+    "all"); a (sequence, camera) that two splits share appears once."""
     from evloc_jax.data.samples import open_sequence
     from evloc_jax.data.splits import pose_range
 
-    jobs = []
+    wanted = []
     if split in ("train", "all"):
-        for s in cfg.train_sequences:
-            n = open_sequence(cfg, s).num_poses
-            jobs += [(s, c, pose_range(n, cfg.margin, s)) for c in cfg.train_cameras]
+        wanted += [(s, c) for s in cfg.train_sequences for c in cfg.train_cameras]
+    if split in ("val", "all"):
+        if cfg.val_sequence:
+            wanted.append((cfg.val_sequence, cfg.val_camera))
+        elif cfg.val_share > 0:
+            wanted += [(s, cfg.val_camera) for s in cfg.train_sequences]
     if split in ("test", "all") and cfg.test_sequence:
-        n = open_sequence(cfg, cfg.test_sequence).num_poses
-        job = (cfg.test_sequence, cfg.test_camera, pose_range(n, cfg.margin, cfg.test_sequence))
-        if job not in jobs:
-            jobs.append(job)
+        wanted.append((cfg.test_sequence, cfg.test_camera))
+    jobs, counts = [], {}
+    for s, c in dict.fromkeys(wanted):
+        if s not in counts:
+            counts[s] = open_sequence(cfg, s).num_poses
+        jobs.append((s, c, pose_range(counts[s], cfg.margin, s)))
     return jobs
 
 
@@ -100,15 +91,3 @@ def preprocess(cfg, *, split: str = "all", map_dtype: str = "float32", chunk: in
     bar.close()
     stats["seconds"] = time.perf_counter() - t0
     return stats
-
-
-def run(args: argparse.Namespace) -> int:
-    from evloc_jax.config import load_config
-
-    cfg = load_config(args.config, overrides=list(args.set)).data
-    stats = preprocess(cfg, split=args.split, map_dtype=args.map_dtype, chunk=args.chunk,
-                       progress=not args.no_progress)
-    print(f"preprocess: {stats['frames']} frames and {stats['maps']} local maps written, "
-          f"{stats['skipped']} poses already cached, {stats['empty_windows']} empty windows, "
-          f"{stats['seconds']:.1f} s -> {cfg.cache_dir}")
-    return 0

@@ -22,23 +22,38 @@ import numpy as np
 
 from evloc_jax.data import augment, cache
 from evloc_jax.data.pipeline import sample_rng
-from evloc_jax.data.splits import (SampleId, make_test_ids, load_test_perturbations, train_ids,
-                                   train_perturbation)
+from evloc_jax.geometry.depth import MAX_DEPTH, OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows
+from evloc_jax.data.splits import (SampleId, draw_perturbations, load_test_perturbations,
+                                   make_test_ids, read_perturbation_file, train_ids,
+                                   train_perturbation, val_share_ids)
+
+SPLITS = ("train", "val", "test")
+
+
+def split_sequences(cfg, split: str) -> list[str]:
+    """The sequences a split of ``cfg`` (a DataConfig) reads; ValueError when it has none."""
+    if split == "test":
+        if not cfg.test_sequence:
+            raise ValueError("data.test_sequence is empty: name the sequence to test on")
+        return [cfg.test_sequence]
+    if split == "val" and cfg.val_sequence:
+        return [cfg.val_sequence]
+    if split == "val" and not cfg.val_share > 0:
+        raise ValueError("no validation split: set data.val_sequence (a sequence of its own) or "
+                         "data.val_share (the last share of each training sequence)")
+    if not cfg.train_sequences:
+        raise ValueError("data.train_sequences is empty: name the sequences to train on")
+    return list(cfg.train_sequences)
 
 
 class EmptyViewError(ValueError):
     """No map point is visible from the initial pose inside the crop: a skippable sample."""
 
 
-def points_bucket(n: int, minimum: int = 1024) -> int:
-    """Padded point count (a power of two >= n, >= minimum) so one compilation serves many maps."""
-    return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
-
-
 def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop, offset,
-             do_mirror: bool = False, angle: float = 0.0, max_depth: float = 10.0,
-             kernel: int = 5, threshold: float = 3.0,
-             points_size: int | None = None, out_of_view: bool = False) -> dict[str, np.ndarray]:
+             do_mirror: bool = False, angle: float = 0.0, max_depth: float = MAX_DEPTH,
+             kernel: int = OCCLUSION_KERNEL, threshold: float = OCCLUSION_THRESHOLD,
+             points_size: int | None = None) -> dict[str, np.ndarray]:
     """One sample from full-resolution inputs.
 
     Args:
@@ -51,8 +66,6 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
       points_size: when given, also return the augmented points padded to this many rows
         (``points`` (P, 3), ``valid`` (P,)), which the OAM needs to recompute targets; points
         behind the camera are dropped first; more than P points left is a ValueError.
-      out_of_view: the target also covers points that leave the crop in the true view
-        (``target_flow``'s option; ``data.target_out_of_view``, training only).
     Returns: events (h, w, C) float32, depth (h, w, 1) float32 = filtered depth / max_depth, flow
       (h, w, 2) float32 pixels, mask (h, w) bool, intrinsics (4,) float32 of the crop (after
       augmentation), perturbation (4, 4) float32 [, points, valid].
@@ -72,13 +85,9 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
     ch, cw = int(crop[0]), int(crop[1])
     intr_crop = np.array(crop_intrinsics(Intrinsics(*intr), top, left), np.float32)
     n = len(points)
-    m = points_bucket(n)
-    pts = np.zeros((m, 3), np.float32)
-    pts[:n] = points
-    valid = np.arange(m) < n
-    ft = target_flow(pts, valid, np.asarray(S, np.float32), Intrinsics(*intr_crop),
-                            ch, cw, kernel=int(kernel), threshold=float(threshold),
-                            out_of_view=bool(out_of_view))
+    pts, valid = pad_rows([points])
+    ft = target_flow(pts[0], valid[0], np.asarray(S, np.float32), Intrinsics(*intr_crop),
+                     ch, cw, kernel=int(kernel), threshold=float(threshold))
     depth = np.asarray(ft.depth)
     if not (depth > 0).any():
         raise EmptyViewError(f"no map point is visible from the initial pose inside the "
@@ -103,9 +112,8 @@ def pad_points(points: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     if len(points) > size:
         raise ValueError(f"the local map has {len(points)} points in front of the camera, more "
                          f"than points_size={size}: raise points_size")
-    out = np.zeros((size, 3), np.float32)
-    out[:len(points)] = points
-    return out, np.arange(size) < len(points)
+    out, valid = pad_rows([points], size)
+    return out[0], valid[0]
 
 
 @functools.lru_cache(maxsize=None)
@@ -200,23 +208,33 @@ class SampleSource:
 
     def __init__(self, cfg, split: str, *, points_size: int | None = None):
         self.points_size = points_size
-        if split not in ("train", "test"):
-            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
         self.cfg, self.split = cfg, split
         if getattr(cfg, "cache_dir", None):
             cache.check_settings(cfg)
-        self.sequences = list(cfg.train_sequences) if split == "train" else [cfg.test_sequence]
+        self.sequences = split_sequences(cfg, split)
         self._readers = {}
         counts = {s: self.reader(s).num_poses for s in self.sequences}
+        box = dict(max_rot_deg=cfg.max_rot_deg, max_trans=cfg.max_trans, max_z=cfg.max_z)
+        self.perturbations = None
         if split == "train":
-            self.ids = train_ids(counts, list(cfg.train_cameras), cfg.margin)
-            self.perturbations = None
-        else:
+            self.ids = train_ids(counts, list(cfg.train_cameras), cfg.margin, cfg.val_share)
+        elif split == "test":
             s = cfg.test_sequence
             self.ids = make_test_ids(s, counts[s], cfg.test_camera, cfg.margin)
             self.perturbations = load_test_perturbations(
-                perturbation_path(cfg), len(self.ids), seed=cfg.perturbation_seed,
-                max_rot_deg=cfg.max_rot_deg, max_trans=cfg.max_trans, max_z=cfg.max_z)
+                perturbation_path(cfg), len(self.ids), seed=cfg.perturbation_seed, **box)
+        else:
+            if cfg.val_sequence:
+                s = cfg.val_sequence
+                self.ids = make_test_ids(s, counts[s], cfg.val_camera, cfg.margin)
+            else:
+                self.ids = val_share_ids(counts, cfg.val_camera, cfg.margin, cfg.val_share)
+            self.perturbations = (read_perturbation_file(cfg.val_perturbations, len(self.ids))
+                                  if cfg.val_perturbations else
+                                  draw_perturbations(len(self.ids), seed=cfg.perturbation_seed + 1,
+                                                     **box))
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -270,8 +288,7 @@ class SampleSource:
         frame, points, intr, n_events, empty = self.inputs(sid)
         h, w = frame.shape[:2]
         if self.split == "train":
-            params = train_perturbation(rng, cfg.max_rot_deg, cfg.max_trans, cfg.max_z,
-                                        cfg.small_offset_p)
+            params = train_perturbation(rng, cfg.max_rot_deg, cfg.max_trans, cfg.max_z)
             offset = augment.crop_offset(h, w, cfg.crop, rng)
             do_mirror, angle = (augment.draw(rng, cfg.mirror_p, cfg.rotate_deg) if cfg.augment
                                 else (False, 0.0))
@@ -282,25 +299,13 @@ class SampleSource:
         S = np.asarray(params_to_transform(np.asarray(params, np.float32)), np.float32)
         return self._assemble(k, sid, frame, points, intr, n_events, empty, S, offset, do_mirror, angle)
 
-    def get_with_perturbation(self, k: int, S: np.ndarray) -> dict[str, np.ndarray]:
-        """Test sample k (centred crop, no augmentation) with the perturbation S (4, 4) instead
-        of its CSV row: e.g. what remains after a first pose estimate (``eval.passes``)."""
-        if self.split != "test":
-            raise ValueError("get_with_perturbation is for the test split")
-        sid = self.ids[k]
-        frame, points, intr, n_events, empty = self.inputs(sid)
-        offset = augment.crop_offset(frame.shape[0], frame.shape[1], self.cfg.crop, None)
-        return self._assemble(k, sid, frame, points, intr, n_events, empty,
-                              np.asarray(S, np.float32), offset, False, 0.0)
-
     def _assemble(self, k, sid, frame, points, intr, n_events, empty, S, offset, do_mirror, angle):
         cfg = self.cfg
         try:
             out = assemble(frame, points, intr, S, crop=cfg.crop, offset=offset,
                            do_mirror=do_mirror, angle=angle, max_depth=cfg.max_depth,
                            kernel=cfg.occlusion_kernel, threshold=cfg.occlusion_threshold,
-                           points_size=self.points_size,
-                           out_of_view=self.split == "train" and cfg.target_out_of_view)
+                           points_size=self.points_size)
             view_ok = True
         except EmptyViewError:
             ch, cw = cfg.crop

@@ -16,6 +16,35 @@ import numpy as np
 from evloc_jax.geometry.camera import Intrinsics, check_intrinsics
 from evloc_jax.geometry.se3 import is_concrete
 
+# the occlusion filter's neighbourhood half-size k (pixels) and cosine-sum threshold (method.md §4):
+# the one place these defaults are written
+OCCLUSION_KERNEL = 5
+OCCLUSION_THRESHOLD = 3.0
+# metres: the network's depth input is depth / MAX_DEPTH (method.md §4)
+MAX_DEPTH = 10.0
+
+
+def points_bucket(n: int, minimum: int = 1024) -> int:
+    """Padded point count: a power of two >= n, >= minimum, so one compilation serves many maps."""
+    return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
+
+
+def pad_rows(rows, size: int | None = None, dtype=np.float32, minimum: int = 1024):
+    """B arrays ``(n_i, ...)`` -> ``(B, size, ...)`` zero-padded and a ``(B, size)`` bool validity
+    mask; ``size`` defaults to ``points_bucket`` of the longest (one compilation per bucket)."""
+    rows = [np.asarray(r) for r in rows]
+    if size is None:
+        size = points_bucket(max(len(r) for r in rows), minimum=minimum)
+    if any(len(r) > size for r in rows):
+        raise ValueError(f"pad_rows: a row has {max(len(r) for r in rows)} entries, more than "
+                         f"size={size}")
+    out = np.zeros((len(rows), size) + rows[0].shape[1:], dtype)
+    valid = np.zeros((len(rows), size), bool)
+    for i, row in enumerate(rows):
+        out[i, :len(row)] = row
+        valid[i, :len(row)] = True
+    return out, valid
+
 
 def check_points(points, valid, name: str = "points") -> None:
     """Raise ValueError for a malformed point set (shape, N = 0, NaN/inf in a valid point).
@@ -168,7 +197,8 @@ def _check_filter_args(depth, kernel, threshold):
             raise ValueError("depth must be finite and >= 0 (0 = empty pixel)")
 
 
-def occlusion_filter(depth, intr: Intrinsics, *, kernel: int = 5, threshold: float = 3.0):
+def occlusion_filter(depth, intr: Intrinsics, *, kernel: int = OCCLUSION_KERNEL,
+                     threshold: float = OCCLUSION_THRESHOLD):
     """Screen-space visibility filter (method.md §4, after Pintus et al. 2011).
 
     ``depth (H, W)`` metres (0 = empty) -> filtered depth ``(H, W)`` float32, occluded pixels set
@@ -185,7 +215,7 @@ def occlusion_filter(depth, intr: Intrinsics, *, kernel: int = 5, threshold: flo
 
 
 def visible_depth_map(points, valid, intr: Intrinsics, height: int, width: int, *,
-                      kernel: int = 5, threshold: float = 3.0):
+                      kernel: int = OCCLUSION_KERNEL, threshold: float = OCCLUSION_THRESHOLD):
     """``depth_map`` followed by ``occlusion_filter``: (depth ``(H, W)`` float32 metres, index
     ``(H, W)`` int32), occluded and empty pixels are 0 / -1."""
     if not isinstance(kernel, (int, np.integer)) or kernel < 1:

@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from evloc_jax.geometry.camera import Intrinsics, check_intrinsics
-from evloc_jax.geometry.depth import _check_size, check_points, pixel_indices, visible_depth_map
+from evloc_jax.geometry.depth import (OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, _check_size,
+                                      check_points, pixel_indices, visible_depth_map)
 from evloc_jax.geometry.se3 import check_se3, invert_transform, transform_points
 
 
@@ -36,16 +37,24 @@ def _clean(points, valid):
     return jnp.where(valid[:, None], points, 0.0)
 
 
-def _visibility(points_true, valid, S, intr, height, width, kernel, threshold, out_of_view):
+@jax.jit
+def initial_view(points_true, S):
+    """``(N, 3)`` float32: points of the true camera frame as the initial camera sees them,
+    ``X_init = S^-1 X_true`` (method.md §5); the computation the targets below make, so that a
+    depth map projected from it is the target's initial depth map, bit for bit."""
+    return transform_points(invert_transform(jnp.asarray(S, jnp.float32)),
+                            jnp.asarray(points_true, jnp.float32))
+
+
+def _visibility(points_true, valid, S, intr, height, width, kernel, threshold):
     """Integer pipeline shared by both targets.
 
-    Returns (keep_pix (H, W) bool: the initial-pose pixel holds a point visible in both views, or
-    with ``out_of_view`` also one in front of the true camera that projects outside its image;
+    Returns (keep_pix (H, W) bool: the initial-pose pixel holds a point visible in both views;
     idx (H, W) int32 winner index in the initial view (0 where not kept); depth_init (H, W);
     points_init (N, 3)).
     """
     n = points_true.shape[0]
-    points_init = transform_points(invert_transform(S), points_true)
+    points_init = initial_view(points_true, S)
     depth_t, index_t = visible_depth_map(points_true, valid, intr, height, width,
                                          kernel=kernel, threshold=threshold)
     depth_i, index_i = visible_depth_map(points_init, valid, intr, height, width,
@@ -54,10 +63,6 @@ def _visibility(points_true, valid, S, intr, height, width, kernel, threshold, o
     seen_t = jnp.zeros((n + 1,), bool).at[jnp.where(index_t >= 0, index_t, n).ravel()].set(True)
     idx = jnp.where(index_i >= 0, index_i, 0)
     keep = (index_i >= 0) & seen_t[idx]
-    if out_of_view:
-        _, inside_t, _, _ = pixel_indices(points_true, valid, intr, height, width)
-        front_t = valid & (points_true[:, 2] > 0)
-        keep = keep | ((index_i >= 0) & front_t[idx] & ~inside_t[idx])
     return keep, jnp.where(keep, idx, 0), depth_i, points_init
 
 
@@ -69,19 +74,13 @@ def _finish(flow, keep, depth, max_flow):
     return FlowTarget(flow, mask, depth)
 
 
-@partial(jax.jit, static_argnames=("height", "width", "kernel", "out_of_view"))
-def _target_flow(points_true, valid, S, intr, height, width, kernel, threshold, max_flow,
-                 out_of_view):
+@partial(jax.jit, static_argnames=("height", "width", "kernel"))
+def _target_flow(points_true, valid, S, intr, height, width, kernel, threshold, max_flow):
     points_true = _clean(points_true, valid)
     keep, idx, depth_i, _ = _visibility(points_true, valid, S, intr, height, width, kernel,
-                                        threshold, out_of_view)
-    flat_t, inside_t, _, uv_t = pixel_indices(points_true, valid, intr, height, width)
+                                        threshold)
+    flat_t, _, _, _ = pixel_indices(points_true, valid, intr, height, width)
     row_t, col_t = flat_t // width, flat_t % width
-    if out_of_view:  # outside the image: the floor of the projection (= truncation inside it)
-        far = 4.0 * (height + width)  # beyond any |flow| < max_flow that matters; no int overflow
-        uv_t = jnp.floor(jnp.clip(uv_t, -far, far)).astype(jnp.int32)
-        col_t = jnp.where(inside_t, col_t, uv_t[:, 0])
-        row_t = jnp.where(inside_t, row_t, uv_t[:, 1])
     rows = jnp.arange(height, dtype=jnp.int32)[:, None]
     cols = jnp.arange(width, dtype=jnp.int32)[None, :]
     # Integer pixels of method.md §4: the initial pixel is where the point sits in depth_init.
@@ -90,13 +89,12 @@ def _target_flow(points_true, valid, S, intr, height, width, kernel, threshold, 
     return _finish(jnp.stack([du, dv], axis=-1), keep, depth_i, max_flow)
 
 
-@partial(jax.jit, static_argnames=("height", "width", "kernel", "out_of_view"))
-def _target_flow_float(points_true, valid, S, intr, height, width, kernel, threshold, max_flow,
-                       out_of_view):
+@partial(jax.jit, static_argnames=("height", "width", "kernel"))
+def _target_flow_float(points_true, valid, S, intr, height, width, kernel, threshold, max_flow):
     sg = jax.lax.stop_gradient
     points_true = _clean(points_true, valid)
     keep, idx, depth_i, _ = _visibility(sg(points_true), valid, sg(S), intr, height, width,
-                                        kernel, threshold, out_of_view)
+                                        kernel, threshold)
     keep, idx = sg(keep), sg(idx)
     # Float projections, differentiable w.r.t. S and the points.
     pts_init = transform_points(invert_transform(S), points_true)
@@ -122,33 +120,27 @@ def _check(points_true, valid, S, intr, height, width, kernel, max_flow):
 
 
 def target_flow(points_true, valid, S, intr: Intrinsics, height: int, width: int, *,
-                kernel: int = 5, threshold: float = 3.0, max_flow: float = 400.0,
-                out_of_view: bool = False) -> FlowTarget:
+                kernel: int = OCCLUSION_KERNEL, threshold: float = OCCLUSION_THRESHOLD,
+                max_flow: float = 400.0) -> FlowTarget:
     """Ground-truth flow (method.md §6) with the integer pixels of method.md §4.
 
     points_true ``(N, 3)`` metres in the true camera frame, valid ``(N,)`` bool, S ``(4, 4)`` the
     perturbation (initial camera sees ``S^-1 X``). flow[v, u] = (u_true - u, v_true - v) for each
     initial-pose pixel (u, v) holding a point visible in both views; mask = flow != 0 (either
     component) and |flow| < max_flow. An empty view gives zero flow and an empty mask.
-
-    ``out_of_view`` (an extension; False = method.md §6): a point of the initial view that is in front
-    of the true camera but projects outside its image keeps its flow too, with u_true, v_true the
-    floor of its projection, as RAFT's training flows keep the pixels that leave the frame.
-    method.md §6 drops them, and since only the flows that stay inside are kept near a border, the
-    supervised flows there point inwards on average (docs/results.md, eleventh session).
     """
     _check(points_true, valid, S, intr, height, width, kernel, max_flow)
     return _target_flow(jnp.asarray(points_true), jnp.asarray(valid, bool), jnp.asarray(S), intr,
-                        height, width, kernel, threshold, max_flow, bool(out_of_view))
+                        height, width, kernel, threshold, max_flow)
 
 
 def target_flow_float(points_true, valid, S, intr: Intrinsics, height: int, width: int, *,
-                      kernel: int = 5, threshold: float = 3.0, max_flow: float = 400.0,
-                      out_of_view: bool = False) -> FlowTarget:
+                      kernel: int = OCCLUSION_KERNEL, threshold: float = OCCLUSION_THRESHOLD,
+                      max_flow: float = 400.0) -> FlowTarget:
     """Like ``target_flow`` but flow = float projection of the true view minus float projection
     of the initial view, differentiable w.r.t. S (and the points). Which pixels hold a flow
-    (visibility, winners, mask's support) comes from the integer pipeline under stop_gradient;
-    ``out_of_view`` as there. Used by the differentiable OAM (``oam_gradient = "through"``)."""
+    (visibility, winners, mask's support) comes from the integer pipeline under stop_gradient.
+    Used by the differentiable OAM (``oam_gradient = "through"``)."""
     _check(points_true, valid, S, intr, height, width, kernel, max_flow)
     return _target_flow_float(jnp.asarray(points_true), jnp.asarray(valid, bool), jnp.asarray(S),
-                              intr, height, width, kernel, threshold, max_flow, bool(out_of_view))
+                              intr, height, width, kernel, threshold, max_flow)

@@ -33,8 +33,6 @@ class RAFTConfig:
     encoder_widths: channels of the three encoder stages (1/2, 1/4, 1/8 resolution), all three
         encoders; (64, 96, 128) is RAFT's and the release's. Narrower stages cut the encoders'
         cost, which dominates a small model's step (an extension for CPU budgets).
-    confidence: add the confidence head (``models/confidence.py``, an extension): per-pixel
-        logits that the flow is accurate, ``RAFTOutput.confidence``.
     """
 
     event_channels: int = 2
@@ -52,7 +50,6 @@ class RAFTConfig:
     remat: bool = False
     context_norm: str = "batch"
     encoder_widths: tuple[int, int, int] = (64, 96, 128)
-    confidence: bool = False
 
     def __post_init__(self):
         ints = ("event_channels", "feature_dim", "hidden_dim", "context_dim", "corr_levels",

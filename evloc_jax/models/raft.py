@@ -14,7 +14,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from evloc_jax.models.confidence import ConfidenceHead
 from evloc_jax.models.config import RAFTConfig
 from evloc_jax.models.corr import build_pyramid, correlation_volume, lookup
 from evloc_jax.models.encoders import BasicEncoder
@@ -25,13 +24,11 @@ from evloc_jax.models.upsample import convex_upsample
 
 class RAFTOutput(NamedTuple):
     """flow_up (iters, B, H, W, 2) px after each iteration; flow_low (B, H/8, W/8, 2) px after the
-    last one; aux (iters, B, 6) [tx, ty, tz (m), rx, ry, rz (rad)] from the OAM, or None;
-    confidence (B, H, W) logits that the last flow is accurate (the confidence head), or None."""
+    last one; aux (iters, B, 6) [tx, ty, tz (m), rx, ry, rz (rad)] from the OAM, or None."""
 
     flow_up: jax.Array
     flow_low: jax.Array
     aux: Optional[jax.Array]
-    confidence: Optional[jax.Array] = None
 
 
 def coords_grid(b: int, h: int, w: int) -> jax.Array:
@@ -121,16 +118,11 @@ class EventDepthRAFT(nn.Module):
             hidden_dim=cfg.hidden_dim, corr_radius=cfg.corr_radius, name="update_block")(
             (coords0, net), pyramid, inp, coords0)
 
-        confidence = None
-        if cfg.confidence:
-            corr = lookup(pyramid, coords1, cfg.corr_radius)
-            confidence = ConfidenceHead(name="confidence_head")(net, corr, coords1 - coords0)
-
         aux = None
         if cfg.oam:
             warped = warp_features(fmap1, flow_low, cfg.oam_warp)
             aux = OffsetHead(cfg.oam_dropout, name="offset_head")(warped, fmap2, train)
-        return RAFTOutput(flow_up=flow_up, flow_low=flow_low[-1], aux=aux, confidence=confidence)
+        return RAFTOutput(flow_up=flow_up, flow_low=flow_low[-1], aux=aux)
 
 
 def variable_shapes(model: EventDepthRAFT, batch_size: int = 1) -> dict:

@@ -247,7 +247,6 @@ def infer_config(sd: Mapping[str, np.ndarray], image_size=None, **overrides) -> 
               feature_dim=shape("fnet_event.conv2.weight")[0], hidden_dim=hidden,
               context_dim=shape("cnet.conv2.weight")[0] - hidden, corr_levels=levels,
               corr_radius=radius, oam="offset_head.fc1.weight" in sd,
-              confidence="confidence_head.conv1.weight" in sd,
               context_norm="batch" if "cnet.norm1.weight" in sd else "instance",
               encoder_widths=(shape("fnet_event.conv1.weight")[0],
                               shape("fnet_event.layer2.0.conv1.weight")[0],

@@ -1,6 +1,6 @@
 """Edge alignment: refine a pose by moving the map's edges onto the events (an extension).
 
-    options = EdgeAlignment()            # or options_from_config(cfg.eval, cfg.data)
+    options = EdgeAlignment()            # the [edge_align] section of a config
     S_refined, used = refine_poses(S_est, maps_init, event_frames, intrinsics, options)
 
 Not part of the method (docs/method.md) or the paper: a classical refinement after PnP (docs/evaluation.md). Events fire
@@ -34,41 +34,46 @@ import jax
 import jax.numpy as jnp
 
 from evloc_jax.geometry.camera import Intrinsics
-from evloc_jax.geometry.depth import visible_depth_map
+from evloc_jax.geometry.depth import (OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows,
+                                      visible_depth_map)
 from evloc_jax.geometry.se3 import se3_exp
 from evloc_jax.geometry.surface import surface_variation
 
 
 @dataclasses.dataclass(frozen=True)
 class EdgeAlignment:
-    """px: the Tukey cut-off of each stage, px (decreasing: coarse to fine); steps:
-    Levenberg-Marquardt steps per stage; variation: surface variation above which a map point is
-    an edge (``geometry.surface``); cell: its voxel edge, m (the defaults are those of
-    ``eval.edge_*``, chosen on synth_val_0); damping: the initial Levenberg-Marquardt damping of
-    each stage, as a share of the mean diagonal of the normal matrix; min_points: a step moves
-    only with at least this many edge points inside the cut-off; kernel / threshold: method.md §4's
-    occlusion filter, which decides what is visible."""
+    """The ``[edge_align]`` section. px: the Tukey cut-off of each stage, px (decreasing: coarse
+    to fine); steps: Levenberg-Marquardt steps per stage; variation: surface variation above
+    which a map point is an edge (``geometry.surface``; 0.04 picks creases in a map with 1 cm
+    noise); cell: its voxel edge, m (about 1.5-2 x the map's point spacing; variation and cell
+    were chosen on a validation scene, docs/results.md); damping: the initial
+    Levenberg-Marquardt damping of each stage, as a share of the mean diagonal of the normal
+    matrix; min_points: a step moves only with at least this many edge points inside the
+    cut-off. Whether it runs at all is ``localize.edge_align``."""
 
-    px: tuple = (8.0, 6.0, 4.0, 3.0)
+    px: tuple[float, ...] = (8.0, 6.0, 4.0, 3.0)
     steps: int = 5
     variation: float = 0.04
     cell: float = 0.06
     damping: float = 1e-3
     min_points: int = 10
-    kernel: int = 5
-    threshold: float = 3.0
 
     def __post_init__(self):
         px = tuple(float(p) for p in self.px)
         object.__setattr__(self, "px", px)
         if not px or any(p <= 0 for p in px):
-            raise ValueError(f"edge alignment px must be a non-empty list of cut-offs > 0 px, got {px}")
+            raise ValueError(f"edge_align.px = {list(px)} must be a non-empty list of cut-offs > 0 "
+                             "pixels, coarse to fine (e.g. [8, 6, 4, 3])")
         if int(self.steps) < 1:
-            raise ValueError(f"edge alignment steps must be >= 1, got {self.steps}")
+            raise ValueError(f"edge_align.steps = {self.steps} must be >= 1")
         if not 0.0 < float(self.variation) < 1.0 / 3.0:
-            raise ValueError(f"edge alignment variation must be in (0, 1/3), got {self.variation}")
+            raise ValueError(f"edge_align.variation = {self.variation} must lie in (0, 1/3) (a "
+                             "surface variation)")
         if float(self.cell) <= 0:
-            raise ValueError(f"edge alignment cell must be > 0 m, got {self.cell}")
+            raise ValueError(f"edge_align.cell = {self.cell} must be > 0 m")
+        if not float(self.damping) > 0 or int(self.min_points) < 1:
+            raise ValueError(f"edge_align.damping must be > 0 and edge_align.min_points >= 1, got "
+                             f"{self.damping} and {self.min_points}")
 
 
 @jax.jit
@@ -153,9 +158,10 @@ def _levenberg_marquardt_step(S, lam, points, use_point, dist, grad_u, grad_v, i
     return S, lam, n_used
 
 
-@partial(jax.jit, static_argnames=("options",))
+@partial(jax.jit, static_argnames=("options", "kernel", "threshold"))
 def align_edges(S, points, valid, edge_index, edge_valid, event_mask, intr: Intrinsics,
-                options: EdgeAlignment):
+                options: EdgeAlignment, kernel: int = OCCLUSION_KERNEL,
+                threshold: float = OCCLUSION_THRESHOLD):
     """Refine the estimate ``S (4, 4)`` (initial camera -> true camera) against an event frame.
 
     Args:
@@ -168,6 +174,7 @@ def align_edges(S, points, valid, edge_index, edge_valid, event_mask, intr: Intr
         event_mask: (H, W) bool, the pixels with events (the network's event frame != 0); pixel
             (row v, column u) is centred on the projection (u, v), as in OpenCV and the simulator.
         intr: the image's intrinsics (crop-adjusted when the frame is a crop).
+        kernel, threshold: the occlusion filter (method.md §4) that decides what is visible.
     Returns:
         (S refined (4, 4), edge points used in the last step (int)).
     """
@@ -179,8 +186,7 @@ def align_edges(S, points, valid, edge_index, edge_valid, event_mask, intr: Intr
     def stage(carry, tau):
         S, _ = carry
         Y = points @ S[:3, :3].T + S[:3, 3]
-        _, index = visible_depth_map(Y, valid, intr, h, w, kernel=options.kernel,
-                                     threshold=options.threshold)
+        _, index = visible_depth_map(Y, valid, intr, h, w, kernel=kernel, threshold=threshold)
         seen = jnp.zeros(points.shape[0], bool).at[index.reshape(-1)].set(True, mode="drop")
         use_point = seen[edge_index] & edge_valid
 
@@ -199,29 +205,25 @@ def align_edges(S, points, valid, edge_index, edge_valid, event_mask, intr: Intr
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(options: EdgeAlignment):
-    return jax.jit(jax.vmap(partial(align_edges, options=options)))
+def _batched(options: EdgeAlignment, kernel: int, threshold: float):
+    return jax.jit(jax.vmap(partial(align_edges, options=options, kernel=kernel,
+                                    threshold=threshold)))
 
 
 def align_edges_batch(S, points, valid, edge_index, edge_valid, event_mask, intr: Intrinsics,
-                      options: EdgeAlignment):
+                      options: EdgeAlignment, kernel: int = OCCLUSION_KERNEL,
+                      threshold: float = OCCLUSION_THRESHOLD):
     """``align_edges`` over a leading batch axis B of every argument (intrinsics with (B,)
     fields), one compilation per options and shapes. Returns (S (B, 4, 4), used (B,))."""
-    return _batched(options)(S, points, valid, edge_index, edge_valid, event_mask, intr)
+    return _batched(options, int(kernel), float(threshold))(S, points, valid, edge_index,
+                                                            edge_valid, event_mask, intr)
 
 
 _variation_batch = jax.jit(jax.vmap(surface_variation, in_axes=(0, 0, None)))
 
 
-def options_from_config(eval_cfg, data_cfg) -> EdgeAlignment:
-    """``EdgeAlignment`` from ``eval.edge_align_*`` and the data's occlusion filter (method.md §4)."""
-    return EdgeAlignment(px=tuple(eval_cfg.edge_align_px), steps=int(eval_cfg.edge_align_steps),
-                         variation=float(eval_cfg.edge_variation), cell=float(eval_cfg.edge_cell),
-                         kernel=int(data_cfg.occlusion_kernel),
-                         threshold=float(data_cfg.occlusion_threshold))
-
-
-def refine_poses(S, points_init, event_frames, intrinsics, options: EdgeAlignment):
+def refine_poses(S, points_init, event_frames, intrinsics, options: EdgeAlignment, *,
+                 kernel: int = OCCLUSION_KERNEL, threshold: float = OCCLUSION_THRESHOLD):
     """Host-side ``align_edges_batch`` over a list of samples of any point counts.
 
     Args:
@@ -229,36 +231,25 @@ def refine_poses(S, points_init, event_frames, intrinsics, options: EdgeAlignmen
         points_init: B arrays (N_i, 3), each sample's local map in its initial camera frame, m.
         event_frames: (B, H, W, C) the network's event input (an event pixel is any channel != 0).
         intrinsics: (B, 4) [fx, fy, cx, cy] of the (H, W) frames.
+        kernel, threshold: the occlusion filter (method.md §4).
     Returns:
         (S refined (B, 4, 4) float64, used (B,) int: edge points in each sample's last step).
-    The maps are padded to one power-of-two size per call (``data.samples.points_bucket``), so a
-    run compiles once per size.
+    The maps are padded to one power-of-two size per call (``geometry.depth.points_bucket``), so
+    a run compiles once per size.
     """
     import numpy as np
-
-    from evloc_jax.data.samples import points_bucket
 
     S = np.asarray(S, np.float64)
     frames = np.asarray(event_frames)
     if S.ndim != 3 or S.shape[1:] != (4, 4) or len(points_init) != len(S) or len(frames) != len(S):
         raise ValueError(f"refine_poses: need S (B, 4, 4), B maps and B frames; got {S.shape}, "
                          f"{len(points_init)} maps, {frames.shape}")
-    def stack_padded(rows, size, dtype):  # B arrays (n_i, ...) -> (B, size, ...), valid (B, size)
-        out = np.zeros((len(rows), size) + np.shape(rows[0])[1:], dtype)
-        valid = np.zeros((len(rows), size), bool)
-        for i, row in enumerate(rows):
-            out[i, :len(row)] = row
-            valid[i, :len(row)] = True
-        return out, valid
-
-    points, valid = stack_padded(points_init, max(points_bucket(len(p)) for p in points_init),
-                                 np.float32)
+    points, valid = pad_rows(points_init)
     variation = np.asarray(_variation_batch(points, valid, float(options.cell)))
     edges = [np.flatnonzero(valid[i] & (variation[i] > options.variation)) for i in range(len(S))]
-    edge_index, edge_valid = stack_padded(
-        edges, points_bucket(max(len(e) for e in edges), minimum=256), np.int32)
+    edge_index, edge_valid = pad_rows(edges, dtype=np.int32, minimum=256)
     intr = Intrinsics(*np.asarray(intrinsics, np.float32).T)
     mask = np.any(frames != 0, axis=-1)
     S_ref, used = align_edges_batch(jnp.asarray(S, jnp.float32), points, valid, edge_index,
-                                    edge_valid, mask, intr, options)
+                                    edge_valid, mask, intr, options, kernel, threshold)
     return np.asarray(S_ref, np.float64), np.asarray(used, np.int64)

@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
-from evloc_jax.config import config_from_dict, config_to_dict, diff_configs
+from evloc_jax.options import differences, to_plain
 
 # fields that may change between the run that wrote a checkpoint and the one resuming it
 RESUMABLE_CHANGES = ("train.workdir", "train.log_every", "train.epochs")
@@ -72,12 +72,12 @@ class Checkpointer:
 
     def save(self, state, *, config, data_state: dict | None = None, **info) -> None:
         """Save ``state`` as the newest step; ``info`` (JSON-able) goes into ``extra``."""
-        extra = {"config": config_to_dict(config), "data_state": data_state, **info}
+        extra = {"config": to_plain(config), "data_state": data_state, **info}
         self._save(self.latest, state, extra)
 
     def save_best(self, state, epe: float, *, config, data_state: dict | None = None, **info) -> None:
         """Save ``state`` as the best checkpoint (call when the validation EPE improved)."""
-        extra = {"config": config_to_dict(config), "data_state": data_state, "epe": float(epe), **info}
+        extra = {"config": to_plain(config), "data_state": data_state, "epe": float(epe), **info}
         self._save(self.best, state, extra, metrics={"epe": float(epe)})
 
     def latest_step(self) -> int | None:
@@ -110,8 +110,7 @@ class Checkpointer:
                               CheckpointFallbackWarning, stacklevel=2)
                 continue
             if config is not None:
-                saved = config_from_dict(extra["config"], f"{path}/extra")
-                diffs = [d for d in diff_configs(saved, config)
+                diffs = [d for d in differences(extra["config"], to_plain(config))
                          if d.split(":")[0] not in allowed_changes]
                 if diffs:
                     raise ValueError(

@@ -26,7 +26,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from evloc_jax.config import save_config
+from evloc_jax.data.files import write_text
+from evloc_jax.options import to_plain
 from evloc_jax.training import parallel
 from evloc_jax.training.checkpoint import Checkpointer, load_weights
 from evloc_jax.training.optim import learning_rate_schedule
@@ -127,7 +128,7 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
     elif config.train.init_from:
         params, batch_stats = load_weights(config.train.init_from, state.params, state.batch_stats)
         state = state.replace(params=params, batch_stats=batch_stats)
-    save_config(config, workdir / "config.json")
+    write_text(workdir / "config.json", json.dumps(to_plain(config), indent=2, sort_keys=True) + "\n")
 
     state = parallel.replicate(state, mesh)
     train_step, eval_step = _compiled_steps(model, config, mesh)

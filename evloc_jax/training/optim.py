@@ -12,7 +12,6 @@ is multiplied by the learning rate and applied to every parameter, as torch.opti
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import optax
 
@@ -59,21 +58,9 @@ def learning_rate_schedule(train_cfg, steps_per_epoch: int):
 
 
 def make_optimizer(train_cfg, steps_per_epoch: int) -> optax.GradientTransformation:
-    """clip_by_global_norm(clip_norm) -> AdamW(schedule, b1 0.9, b2 0.999, eps, weight_decay).
-
-    With ``train.freeze_flow`` the chain updates only the ``confidence_head`` parameters; every
-    other parameter gets a zero update (no weight decay either)."""
-    chain = optax.chain(
+    """clip_by_global_norm(clip_norm) -> AdamW(schedule, b1 0.9, b2 0.999, eps, weight_decay)."""
+    return optax.chain(
         optax.clip_by_global_norm(train_cfg.clip_norm),
         optax.adamw(learning_rate_schedule(train_cfg, steps_per_epoch), b1=0.9, b2=0.999,
                     eps=train_cfg.eps, weight_decay=train_cfg.weight_decay),
     )
-    if not getattr(train_cfg, "freeze_flow", False):
-        return chain
-
-    def labels(params):
-        return {name: jax.tree.map(lambda _, n=name: "train" if n == "confidence_head" else "frozen",
-                                   value)
-                for name, value in params.items()}
-
-    return optax.multi_transform({"train": chain, "frozen": optax.set_to_zero()}, labels)

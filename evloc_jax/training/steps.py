@@ -6,9 +6,6 @@
 batch: depth (B,H,W,1) in [0,1], events (B,H,W,C) in [0,1], flow (B,H,W,2) px, mask (B,H,W)
 bool; with the OAM also points (B,N,3), valid (B,N), perturbation (B,4,4), intrinsics (B,4);
 with ``train.pose_loss_weight`` > 0 also intrinsics (pose_loss.py).
-With ``model.confidence`` the confidence head's loss is added (``train.confidence_weight``);
-with ``train.freeze_flow`` it is the whole loss and the flow network's parameters are detached
-(the optimiser leaves them unchanged too: optim.py), so a step costs a forward of the network.
 The dropout key of step s is ``fold_in(state.rng, s)``, so a resumed run draws the same keys.
 A step whose loss or gradient is not finite leaves the state unchanged (metrics show it); the
 loop then stops.
@@ -23,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from evloc_jax.training.loss import confidence_loss, flow_metrics, sequence_loss
+from evloc_jax.training.loss import flow_metrics, sequence_loss
 from evloc_jax.training.pose_loss import pose_loss
 from evloc_jax.training.targets import OAM_KEYS, step_targets
 
@@ -45,13 +42,8 @@ def train_step_fn(model, cfg):
     """The pure (unjitted) train step; jit it yourself or use ``make_train_step``."""
     iters, gamma = cfg.train.iters, cfg.train.gamma
     pose_weight = float(cfg.train.pose_loss_weight)
-    confidence_weight = float(cfg.train.confidence_weight) if cfg.model.confidence else 0.0
-    freeze = bool(cfg.train.freeze_flow)
 
     def loss_fn(params, state, batch, key):
-        if freeze:  # only the confidence head gets a gradient
-            params = {name: value if name == "confidence_head" else jax.lax.stop_gradient(value)
-                      for name, value in params.items()}
         variables = {"params": params, "batch_stats": state.batch_stats}
         out, new_vars = model.apply(variables, batch["depth"], batch["events"], iters=iters,
                                     train=True, rngs={"dropout": key}, mutable=["batch_stats"])
@@ -65,17 +57,6 @@ def train_step_fn(model, cfg):
                 max_depth=cfg.data.max_depth, gamma=gamma, inlier_px=cfg.train.pose_loss_inlier_px)
             metrics["flow_loss"] = loss
             loss = loss + pose_weight * extra
-            metrics["loss"] = loss
-        confidence = getattr(out, "confidence", None)  # models other than EventDepthRAFT may lack it
-        if confidence is not None and (confidence_weight > 0.0 or freeze):
-            last_target = target[-1] if target.ndim == 5 else target
-            last_mask = mask[-1] if mask.ndim == 4 else mask
-            extra, more = confidence_loss(confidence, out.flow_up[-1], last_target, last_mask,
-                                          batch["depth"][..., 0] > 0, cfg.train.confidence_px,
-                                          cfg.train.confidence_quantile)
-            metrics.update(more)
-            metrics.setdefault("flow_loss", loss)
-            loss = confidence_weight * extra if freeze else loss + confidence_weight * extra
             metrics["loss"] = loss
         return loss, (metrics, new_vars.get("batch_stats", state.batch_stats))
 
@@ -101,7 +82,7 @@ def make_train_step(model, cfg):
 
 
 def eval_step_fn(model, cfg):
-    iters = cfg.eval.iters
+    iters = cfg.localize.iters
 
     def step(state, batch):
         variables = {"params": state.params, "batch_stats": state.batch_stats}
@@ -113,5 +94,5 @@ def eval_step_fn(model, cfg):
 
 @functools.lru_cache(maxsize=16)
 def make_eval_step(model, cfg):
-    """``jax.jit`` of the test-mode step (``eval.iters`` iterations, running batch statistics)."""
+    """``jax.jit`` of the test-mode step (``localize.iters`` iterations, running batch statistics)."""
     return jax.jit(eval_step_fn(model, cfg))

@@ -20,7 +20,7 @@ OAM_KEYS = ("points", "valid", "perturbation", "intrinsics")
 
 
 def oam_targets(aux, batch: dict, *, mode: str, kernel: int, threshold: float,
-                max_flow: float = 400.0, out_of_view: bool = False):
+                max_flow: float = 400.0):
     """Per-iteration targets from the auxiliary transforms.
 
     aux: (iters, B, 6); batch: points (B,N,3) true-camera frame metres, valid (B,N) bool,
@@ -54,8 +54,7 @@ def oam_targets(aux, batch: dict, *, mode: str, kernel: int, threshold: float,
 
     def one(points, valid, s, intr):
         out = fn(points, valid, s, Intrinsics.from_array(intr), height, width,
-                 kernel=kernel, threshold=threshold, max_flow=max_flow,
-                 out_of_view=out_of_view)
+                 kernel=kernel, threshold=threshold, max_flow=max_flow)
         return out.flow, out.mask
 
     per_batch = jax.vmap(one, in_axes=(0, 0, 0, 0))
@@ -72,5 +71,4 @@ def step_targets(out, batch: dict, cfg):
     if not cfg.model.oam or aux is None:
         return batch["flow"], batch["mask"]
     return oam_targets(aux, batch, mode=cfg.train.oam_gradient, kernel=cfg.data.occlusion_kernel,
-                       threshold=cfg.data.occlusion_threshold,
-                       out_of_view=cfg.data.target_out_of_view)
+                       threshold=cfg.data.occlusion_threshold)

@@ -10,14 +10,16 @@ Events (one of):
 Map: --map F (.pcd or .npy (N, 3), metres). Without --pose it is in the initial camera frame;
 with --pose P (4 x 4 T_world_cam of the initial camera, camera -> world; .npy or text) it is in
 the world frame. Intrinsics: --intrinsics fx,fy,cx,cy of the full image (--size H,W for --events
-without height/width). The map's depth image and the event frame are cropped (centred) to
---crop H,W (default: eval.crop of the config, else data.crop).
+without height/width). The event frame is cropped (centred) to --crop H,W (default data.crop),
+and the map's depth input is projected on that crop.
 
-Output: the estimate S (initial camera -> refined camera, method.md §5), the refined camera pose
-(``T_world_cam @ inv(S)`` with --pose, else ``inv(S)`` in initial-camera coordinates), PnP
-success and counts; printed and written as JSON to --out. With ``eval.edge_align`` (the shipped
-demo config has it) a successful PnP estimate is then refined by aligning the map's edges with
-the events (``pose.edge_alignment``); the JSON also holds the PnP estimate, ``S_init_to_pnp``.
+The window is localised by the one pipeline (``pose.localize.localize``, with the config's
+[localize] and [edge_align] sections: the same as ``evloc evaluate``). Output: the estimate S
+(initial camera -> refined camera, method.md §5), the refined camera pose (``T_world_cam @
+inv(S)`` with --pose, else ``inv(S)`` in initial-camera coordinates), the outcome (``status``:
+"ok", or why the window was not localised, in which case S is the identity) and the counts;
+printed and written as JSON to --out. ``S_init_to_pnp`` is the estimate before the edge
+alignment (``localize.edge_align``, on in the shipped demo config).
 """
 
 from __future__ import annotations
@@ -50,10 +52,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "world frame; without it the map is in the initial camera frame")
     parser.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy of the full image (pixels)")
     parser.add_argument("--size", default=None, help="H,W of the full image (pixels)")
-    parser.add_argument("--crop", default=None, help="H,W centred crop (default: eval.crop, else data.crop)")
+    parser.add_argument("--crop", default=None, help="H,W centred crop (default: data.crop)")
     parser.add_argument("--ckpt", required=True, help="orbax checkpoint folder or release .pth")
     parser.add_argument("--config", default=None, help="experiment TOML (default: the checkpoint's)")
-    parser.add_argument("--iters", type=int, default=None, help="RAFT iterations (default eval.iters)")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a config value (repeatable), e.g. --set localize.passes=2")
     parser.add_argument("--out", default="localize.json", help="JSON output file")
 
 
@@ -135,22 +138,20 @@ def _event_input(args, cfg):
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from evloc_jax.config import evaluation_config
     from evloc_jax.data import augment
-    from evloc_jax.data.samples import assemble
+    from evloc_jax.evaluation.report import write_json
+    from evloc_jax.geometry.camera import Intrinsics, crop as crop_intrinsics
     from evloc_jax.pose.localize import localize
-    from evloc_jax.pose.pnp import PnPOptions
-    from evloc_jax.pose.report import write_json
-    from evloc_jax.pose.weights import load_model, resolve_config
+    from evloc_jax.weights import load_model, resolve_config
 
-    cfg = resolve_config(args.ckpt, args.config)
+    cfg = resolve_config(args.ckpt, args.config, args.set)
     frame, intr, window = _event_input(args, cfg)
     if args.intrinsics:
         intr = np.asarray(_floats(args.intrinsics, 4, "--intrinsics"), np.float64)
     if intr is None:
         raise ValueError("pass --intrinsics fx,fy,cx,cy (pixels, full image)")
     crop = (tuple(int(v) for v in _floats(args.crop, 2, "--crop")) if args.crop
-            else tuple(evaluation_config(cfg).data.crop))
+            else tuple(cfg.data.crop))
     h, w = frame.shape[:2]
     if crop[0] > h or crop[1] > w:
         raise ValueError(f"crop {crop[0]}x{crop[1]} is larger than the {h}x{w} image: pass --crop H,W")
@@ -160,39 +161,29 @@ def run(args: argparse.Namespace) -> int:
     if T_world_init is not None:  # world -> initial camera
         T = np.linalg.inv(T_world_init)
         points = points @ T[:3, :3].T + T[:3, 3]
-    points = points[points[:, 2] > 0].astype(np.float32)
-    if len(points) == 0:
+    points = points.astype(np.float32)
+    if not (points[:, 2] > 0).any():
         raise ValueError(f"no map point of {args.map} lies in front of the initial camera: check "
                          "--pose (camera -> world) and the map's frame")
-    # the initial view: S = identity makes assemble's "true" camera the initial one
-    sample = assemble(frame, points, intr, np.eye(4, dtype=np.float32), crop=crop,
-                      offset=augment.crop_offset(h, w, crop, None), max_depth=cfg.data.max_depth,
-                      kernel=cfg.data.occlusion_kernel, threshold=cfg.data.occlusion_threshold)
+    top, left = augment.crop_offset(h, w, crop, None)
+    frame = np.ascontiguousarray(frame[top:top + crop[0], left:left + crop[1]])
+    intr_crop = np.asarray(crop_intrinsics(Intrinsics(*intr), top, left), np.float64)
     model, variables = load_model(args.ckpt, cfg)
-    iters = cfg.eval.iters if args.iters is None else int(args.iters)
-    S, info = localize(sample["events"], sample["depth"], sample["intrinsics"], model, variables,
-                       iters=iters, max_depth=cfg.data.max_depth,
-                       pnp_options=PnPOptions(max_reproj_error=float(cfg.eval.max_reproj_error)),
-                       confident_share=cfg.eval.confident_share)
-    extra = {}
-    if cfg.eval.edge_align and info["success"]:  # the extension after PnP (pose/edge_alignment.py)
-        from evloc_jax.pose.edge_alignment import options_from_config, refine_poses
-
-        S_pnp = S
-        S_ref, used = refine_poses(S[None], [points], sample["events"][None],
-                                   np.asarray(sample["intrinsics"])[None],
-                                   options_from_config(cfg.eval, cfg.data))
-        S = S_ref[0]
-        extra = {"S_init_to_pnp": S_pnp.tolist(), "edge_points": int(used[0])}
+    d = cfg.data
+    S, info = localize(frame, points, intr_crop, model, variables, options=cfg.localize,
+                       edge=cfg.edge_align, max_depth=d.max_depth, kernel=d.occlusion_kernel,
+                       threshold=d.occlusion_threshold)
     S_inv = np.linalg.inv(S)
+    aligned = cfg.localize.edge_align and info["success"]
     result = {
-        "S_init_to_refined": S.tolist(),
-        "success": info["success"], "num_matches": info["num_matches"],
-        "num_inliers": info["num_inliers"], "edge_aligned": bool(extra), **extra,
+        "S_init_to_refined": S.tolist(), "S_init_to_pnp": np.asarray(info["S_pnp"]).tolist(),
+        "success": info["success"], "status": info["status"], "num_matches": info["num_matches"],
+        "num_inliers": info["num_inliers"], "edge_aligned": bool(aligned),
+        "edge_points": info["edge_points"],
         "correction_translation_cm": float(np.linalg.norm(S_inv[:3, 3]) * 100.0),
         "correction_rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(S[:3, :3]) - 1) / 2, -1, 1)))),
-        "crop": list(crop), "crop_intrinsics": np.asarray(sample["intrinsics"], float).tolist(),
-        "iters": iters, "window": window,
+        "crop": list(crop), "crop_intrinsics": intr_crop.tolist(),
+        "iters": cfg.localize.iters, "passes": cfg.localize.passes, "window": window,
     }
     if T_world_init is not None:
         result["T_world_cam_initial"] = T_world_init.tolist()
@@ -200,10 +191,12 @@ def run(args: argparse.Namespace) -> int:
     else:
         result["T_init_cam_refined"] = S_inv.tolist()
     write_json(args.out, result)
-    print(f"PnP {'succeeded' if info['success'] else 'FAILED (initial pose kept)'}: "
-          f"{info['num_matches']} matches, {info['num_inliers']} inliers"
-          + (f"; then aligned the map's edges with the events ({extra['edge_points']} edge points)"
-             if extra else ""))
+    if info["success"]:
+        print(f"localised: {info['num_matches']} matches, {info['num_inliers']} inliers"
+              + (f"; then aligned the map's edges with the events ({info['edge_points']} edge "
+                 "points)" if aligned else ""))
+    else:
+        print(f"NOT localised ({info['status']}): the initial pose is kept")
     print(f"correction: {result['correction_translation_cm']:.2f} cm, "
           f"{result['correction_rotation_deg']:.3f} deg")
     key = "T_world_cam_refined" if T_world_init is not None else "T_init_cam_refined"

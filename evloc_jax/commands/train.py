@@ -1,11 +1,10 @@
-"""``evloc train``: config -> data pipeline -> EventDepthRAFT -> train_and_evaluate.
+"""``evloc train --config F [--set section.key=value ...] [--workdir DIR] [--resume] [--max-steps N]``.
 
-    evloc train --config configs/m3ed_falcon_indoor_tsts.toml [--set train.lr=1e-4 ...]
-                [--workdir DIR] [--resume] [--max-steps N]
-
-Fine-tuning is a config with ``train.init_from`` (another run's checkpoints folder) and
-``train.schedule = "constant"``. Validation runs on ``data.test_sequence`` every
-``train.val_every`` epochs (skipped when it is empty).
+Trains per the config (``training.loop.train_and_evaluate``): from scratch, resumed from the run
+folder's newest readable checkpoint (``--resume``), or fine-tuned from ``train.init_from``.
+Validation, which chooses ``checkpoints/best``, runs on the config's validation split
+(``data.val_sequence`` or ``data.val_share``) every ``train.val_every`` epochs; without one there
+is no best checkpoint and the newest is used.
 """
 
 from __future__ import annotations
@@ -29,28 +28,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build(cfg, *, points_size: int = 131072):
-    """(model, train loader, validation callable or None) for ``cfg``."""
-    from evloc_jax.config import model_config
+    """(model, train loader, validation batches callable or None) for ``cfg``."""
     from evloc_jax.data.pipeline import Loader
     from evloc_jax.data.samples import SampleSource
     from evloc_jax.models import EventDepthRAFT
 
     d = cfg.data
-    if not d.train_sequences:
-        raise ValueError("data.train_sequences is empty: name the sequences to train on")
     source = SampleSource(d, "train", points_size=points_size if cfg.model.oam else None)
     train = Loader(source, d.batch_size, seed=d.shuffle_seed, shuffle=True, drop_remainder=True,
                    num_workers=d.num_workers)
     val = None
-    if d.test_sequence:
-        test_source = SampleSource(d, "test")
+    if d.has_validation:
+        val_source = SampleSource(d, "val")
 
         def val():
-            with Loader(test_source, d.batch_size, shuffle=False, drop_remainder=False,
+            with Loader(val_source, d.batch_size, shuffle=False, drop_remainder=False,
                         num_workers=d.num_workers) as loader:
                 yield from loader.epoch_batches()
 
-    return EventDepthRAFT(model_config(cfg)), train, val
+    return EventDepthRAFT(cfg.model), train, val
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
     from evloc_jax.training.loop import TrainingDiverged, train_and_evaluate
     from evloc_jax.training.parallel import initialize_distributed
 
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ValueError(f"--max-steps {args.max_steps}: give a step >= 1")
     initialize_distributed()
     cfg = load_config(args.config, args.overrides)
     workdir = args.workdir or cfg.train.workdir

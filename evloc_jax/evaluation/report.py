@@ -27,8 +27,9 @@ def _stats(t_cm: np.ndarray, r_deg: np.ndarray) -> dict:
 
 
 def summarize(records: dict, *, metric: str, edge_align: bool = False) -> dict:
-    """JSON-able summary of per-sample ``records`` (see ``evaluate.FIELDS``); with
-    ``edge_align`` (``eval.edge_align``) also "pnp": the refined figures before the alignment."""
+    """JSON-able summary of per-sample ``records`` (``harness.FIELDS``); with ``edge_align``
+    (``localize.edge_align``) also "pnp": the refined figures before the alignment. "failures"
+    counts the evaluated samples that were not localised, by reason."""
     ok = np.asarray(records["view_ok"], bool)
     success = np.asarray(records["success"], bool) & ok
     pixels = np.asarray(records["flow_pixels"], np.float64) * ok
@@ -49,6 +50,7 @@ def summarize(records: dict, *, metric: str, edge_align: bool = False) -> dict:
         "empty_views": int((~ok).sum()),
         "empty_event_windows": int(np.sum(np.asarray(records["events_empty"], bool))),
         "outliers": int((ok & ~success).sum()),
+        "failures": _failures(np.asarray(records["status"])[ok & ~success]),
         "successes": int(success.sum()),
         "initial": sel(ok, "init"),
         "refined": sel(ok, "ref"),
@@ -63,6 +65,15 @@ def summarize(records: dict, *, metric: str, edge_align: bool = False) -> dict:
         out["pnp"] = sel(ok, "pnp")
         out["note"] += "; 'refined' is after the edge alignment, 'pnp' before it"
     return out
+
+
+def _failures(status: np.ndarray) -> dict:
+    """{reason: count}; PnP failures are counted together (their status also gives counts)."""
+    out: dict = {}
+    for s in status:
+        reason = str(s).split(" (")[0]
+        out[reason] = out.get(reason, 0) + 1
+    return dict(sorted(out.items()))
 
 
 def _fmt(v, width: int = 8, digits: int = 2) -> str:
@@ -87,6 +98,9 @@ def format_table(summary: dict, title: str = "") -> str:
     lines.append(f"samples {summary['samples']}, evaluated {summary['evaluated']}, outliers "
                  f"{summary['outliers']} (they keep their initial pose in 'refined'), "
                  f"empty views {summary['empty_views']}")
+    if summary.get("failures"):
+        lines.append("not localised: " + ", ".join(f"{n} {reason}" for reason, n in
+                                                   summary["failures"].items()))
     lines.append(f"flow EPE {_fmt(summary['epe_px'], 0)} px, F1 {_fmt(summary['f1_percent'], 0)} %, "
                  f"metric {summary['metric']}")
     return "\n".join(lines)

@@ -72,8 +72,10 @@ def load_model(ckpt, cfg=None):
     Args:
         ckpt: path of a ``.pth`` file or of a checkpoint folder.
         cfg: an ``evloc_jax.config.Config``; for orbax it fixes the network (default: the
-            checkpoint's own config); for a ``.pth`` its ``model.corr_radius`` and (OAM)
-            ``data.crop`` complete what the file's shapes say. A checkpoint that does not fit the configured network raises ValueError.
+            checkpoint's own config); a ``.pth`` fixes the network's sizes itself, and ``cfg``'s
+            [model] must agree with them (else ValueError naming the fields) and completes what
+            shapes cannot say (lookup radius, OAM warp, remat). A checkpoint that does not fit the
+            configured network raises ValueError.
     Returns:
         model: ``EventDepthRAFT``; variables: ``{"params", "batch_stats"}`` (numpy / jax arrays).
     """
@@ -85,11 +87,13 @@ def load_model(ckpt, cfg=None):
 
         # the state_dict fixes every size but the lookup radius (and the OAM's input size)
         sd = release.read_state_dict(path)
-        extra = {} if cfg is None else {"image_size": tuple(cfg.data.crop),
-                                        "corr_radius": int(cfg.model.corr_radius)}
-        return release.state_dict_to_variables(sd, release.infer_config(sd, **extra), source=str(path))
+        if cfg is None:
+            return release.state_dict_to_variables(sd, release.infer_config(sd), source=str(path))
+        inferred = release.infer_config(sd, image_size=tuple(cfg.data.crop),
+                                        corr_radius=int(cfg.model.corr_radius))
+        return release.state_dict_to_variables(sd, _agree(inferred, cfg.model, path),
+                                               source=str(path))
 
-    from evloc_jax.config import model_config
     from evloc_jax.models import EventDepthRAFT
     from evloc_jax.models.raft import variable_shapes
     from evloc_jax.training.checkpoint import load_weights
@@ -97,7 +101,7 @@ def load_model(ckpt, cfg=None):
     root = checkpoint_root(path)
     if cfg is None:
         cfg = checkpoint_config(root)
-    model = EventDepthRAFT(model_config(cfg))
+    model = EventDepthRAFT(cfg.model)
     # shapes only: nothing initialised, the checkpoint supplies the values
     abstract = variable_shapes(model)
     params, batch_stats = load_weights(root, abstract["params"], abstract.get("batch_stats", {}))
@@ -105,6 +109,24 @@ def load_model(ckpt, cfg=None):
     if batch_stats:
         variables["batch_stats"] = batch_stats
     return model, variables
+
+
+# the network settings that a .pth's shapes fix
+SHAPE_FIELDS = ("event_channels", "feature_dim", "hidden_dim", "context_dim", "corr_levels", "oam",
+                "context_norm", "encoder_widths")
+
+
+def _agree(inferred, configured, path):
+    """``configured`` (a RAFTConfig) with the sizes of a .pth, after checking that they agree."""
+    import dataclasses
+
+    wrong = [f"model.{k} = {getattr(configured, k)!r} but the file has {getattr(inferred, k)!r}"
+             for k in SHAPE_FIELDS if getattr(configured, k) != getattr(inferred, k)]
+    if wrong:
+        raise ValueError(f"checkpoint {path} does not fit the configured network: "
+                         f"{'; '.join(wrong)}; use the config it was trained with (the .toml "
+                         "beside it) or change [model] to match")
+    return dataclasses.replace(configured, **{k: getattr(inferred, k) for k in SHAPE_FIELDS})
 
 
 def config_beside(ckpt) -> Path | None:
@@ -119,7 +141,7 @@ def resolve_config(ckpt, config_path=None, overrides=()):
     """The experiment config for a checkpoint: ``config_path`` when given; else the one an orbax
     checkpoint was written with; else, for a ``.pth``, the TOML beside it with the same stem
     (``model.pth`` -> ``model.toml``) when there is one, or the defaults."""
-    from evloc_jax.config import Config, config_from_dict, config_to_dict, load_config
+    from evloc_jax.config import Config, config_to_dict, load_config, with_overrides
 
     path = Path(ckpt)
     config_path = config_path or config_beside(path)
@@ -127,10 +149,5 @@ def resolve_config(ckpt, config_path=None, overrides=()):
         return load_config(config_path, overrides=list(overrides))
     cfg = checkpoint_config(path) if path.is_dir() else Config()
     if overrides:
-        from evloc_jax.config import _apply_override  # noqa: PLC2701 - same parsing as --set
-
-        raw = config_to_dict(cfg)
-        for o in overrides:
-            _apply_override(raw, o)
-        cfg = config_from_dict(raw, f"{ckpt} (with overrides {list(overrides)})")
+        cfg = with_overrides(config_to_dict(cfg), list(overrides), str(ckpt))
     return cfg

@@ -3,7 +3,7 @@
 On a fresh install: a small synthetic sequence (M3ED layout, ``data.synthetic.simulate_sequence``,
 seeded, left camera) is written to ``--out``/data, its test split (perturbation CSV generated
 from the seed) is localised with the shipped checkpoint (``DEFAULT_CKPT``, or ``--ckpt``), and
-the evaluation (``pose.evaluate``) writes the table, ``samples.csv``, ``summary.json``,
+the evaluation (``evaluation.evaluate``, through the one pipeline) writes the table, ``samples.csv``, ``summary.json``,
 ``errors.png`` and overlays to ``--out`` (default ``./evloc_demo``).
 
 The network and data settings come from the checkpoint's own config (an orbax checkpoint saves
@@ -23,7 +23,7 @@ HELP = "simulate a small held-out sequence and localise it with the shipped chec
 
 # the one place that names the shipped checkpoint: a release-style .pth (one file, so that
 # package-data "assets/*" installs it) with its experiment config beside it (demo_small.toml)
-DEFAULT_CKPT = Path(__file__).resolve().parent / "assets" / "demo_small.pth"
+DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "assets" / "demo_small.pth"
 # simulated camera and flight of the demo: the training data's (SimulationConfig fields)
 DEMO_DURATION = 2.0  # seconds: 40 poses at 20 Hz
 DEMO_MARGIN = 3  # poses skipped at each end (the windows of the first poses are partial)
@@ -43,7 +43,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=DEMO_DURATION,
                         help=f"seconds simulated ({SMALL_SENSOR['pose_rate_hz']:.0f} poses per second)")
     parser.add_argument("--margin", type=int, default=DEMO_MARGIN, help="poses skipped at each end")
-    parser.add_argument("--iters", type=int, default=None, help="RAFT iterations (default eval.iters)")
     parser.add_argument("--overlays", type=int, default=4, help="samples drawn as overlays")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -84,14 +83,14 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
     import time
 
-    from evloc_jax.config import evaluation_config
-    from evloc_jax.pose.evaluate import evaluate, model_predictor
-    from evloc_jax.pose.weights import load_model, resolve_config
+    from evloc_jax.evaluation import evaluate
+    from evloc_jax.pose.localize import network_predictor
+    from evloc_jax.weights import load_model, resolve_config
 
     start = time.time()
     ckpt = check_checkpoint(args.ckpt)
     cfg = resolve_config(ckpt, args.config)
-    crop = tuple(evaluation_config(cfg).data.crop)  # the crop that evaluate tests on
+    crop = tuple(cfg.data.crop)
     if crop[0] > args.height or crop[1] > args.width:
         raise ValueError(f"the checkpoint's crop {crop[0]}x{crop[1]} does not fit the simulated "
                          f"{args.height}x{args.width} image: raise --height/--width")
@@ -106,9 +105,8 @@ def run(args: argparse.Namespace) -> int:
                                margin=args.margin, cache_dir="", num_workers=0)
     cfg = dataclasses.replace(cfg, data=data)
     model, variables = load_model(ckpt, cfg)
-    iters = cfg.eval.iters if args.iters is None else int(args.iters)
-    predict = model_predictor(model, variables, iters, cfg.eval.confident_share)
-    result = evaluate(cfg, predict, out_dir=out,
+    iters = cfg.localize.iters
+    result = evaluate(cfg, network_predictor(model, variables, iters), out_dir=out,
                       overlays=args.overlays, progress=not args.no_progress,
                       title=f"evloc demo: simulated held-out sequence (seed {args.seed}), {ckpt.name}, "
                             f"{iters} iterations")
