@@ -14,20 +14,35 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import re
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 PKG = "evloc_jax/data/synthetic"
 
 
+def api(pkg: str) -> SimpleNamespace:
+    """build_world, simulate_camera, render_fn and simulate_sequence of the synthetic package
+    ``pkg``, in either layout: ``world`` / ``render_loop`` / ``sequence`` modules, or the one
+    ``simulate`` module of older refs."""
+    if importlib.util.find_spec(f"{pkg}.render_loop") is not None:
+        world, loop, seq = (importlib.import_module(f"{pkg}.{m}") for m in ("world", "render_loop", "sequence"))
+        return SimpleNamespace(build_world=world.build_world, simulate_camera=loop.simulate_camera,
+                               render_fn=loop.render_fn, simulate_sequence=seq.simulate_sequence)
+    sim = importlib.import_module(f"{pkg}.simulate")
+    return SimpleNamespace(build_world=sim.build_world, simulate_camera=sim.simulate_camera,
+                           render_fn=sim._render_fn, simulate_sequence=sim.simulate_sequence)
+
+
 def load_ref(ref: str, tmp: Path):
-    """Import the synthetic package of git ``ref`` as ``_synth_ref`` (its simulate module)."""
+    """Import the synthetic package of git ``ref`` as ``_synth_ref``: its ``api`` and config module."""
     name = "_synth_" + re.sub(r"\W", "_", ref)
     root = Path(subprocess.check_output(["git", "rev-parse", "--show-toplevel"], text=True).strip())
     files = subprocess.check_output(["git", "ls-tree", "--name-only", f"{ref}:{PKG}"], cwd=root, text=True).split()
@@ -38,12 +53,12 @@ def load_ref(ref: str, tmp: Path):
             src = subprocess.check_output(["git", "show", f"{ref}:{PKG}/{f}"], cwd=root, text=True)
             (dst / f).write_text(src.replace("evloc_jax.data.synthetic", name))
     sys.path.insert(0, str(tmp))
-    return importlib.import_module(f"{name}.simulate"), importlib.import_module(f"{name}.config")
+    return api(name), importlib.import_module(f"{name}.config")
 
 
 def edge_fraction(S, world, cfg, x, y, t, probes):
     """Mean over probe times of the fraction of the last 3 ms's events within 2 px of an edge."""
-    render = S._render_fn(world, cfg, np.eye(4))
+    render = S.render_fn(world, cfg, np.eye(4))
     scores = []
     for t_c in probes:
         gy, gx = np.gradient(render(int(t_c)))
@@ -102,7 +117,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     if args.sequence:
-        from evloc_jax.data.synthetic import config as C_new, simulate as S_new
+        from evloc_jax.data.synthetic import config as C_new
+
+        S_new = api("evloc_jax.data.synthetic")
 
         res = {}
         with tempfile.TemporaryDirectory() as tmp:
@@ -119,7 +136,9 @@ def main(argv=None) -> int:
                   f"{b['events'] / a['events']:.4f}")
         return 0
 
-    from evloc_jax.data.synthetic import config as C_new, simulate as S_new
+    from evloc_jax.data.synthetic import config as C_new
+
+    S_new = api("evloc_jax.data.synthetic")
 
     def cameras(world):
         out = [("left", np.eye(4))]

@@ -51,7 +51,7 @@ def simulate(out: str, names, sensor: dict | None = None) -> None:
     from pathlib import Path
 
     from evloc_jax.data.synthetic.config import SimulationConfig
-    from evloc_jax.data.synthetic.simulate import simulate_sequence
+    from evloc_jax.data.synthetic import simulate_sequence
 
     unknown = [n for n in names if n not in SEQUENCES]
     if unknown:

@@ -1,4 +1,4 @@
-"""The readers and samples on a sequence written by the synthetic helper's simulator."""
+"""The readers and samples on a sequence written by the simulator (``data.synthetic``)."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ pytestmark = pytest.mark.slow  # the simulation takes ~10-25 s on the shared CPU
 
 @pytest.fixture(scope="module")
 def sim_root(tmp_path_factory):
-    sim = pytest.importorskip("evloc_jax.data.synthetic.simulate",
-                              reason="the synthetic helper's simulator is not merged yet")
+    sim = pytest.importorskip("evloc_jax.data.synthetic",
+                              reason="the simulator is not installed")
     from evloc_jax.data.synthetic.config import SimulationConfig
 
     root = tmp_path_factory.mktemp("sim")

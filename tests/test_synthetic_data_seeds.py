@@ -26,7 +26,7 @@ def test_sensor_flags_reach_the_simulator_and_bad_groups_fail(tmp_path, monkeypa
     import pytest
 
     sd = import_experiment("synthetic_data")
-    from evloc_jax.data.synthetic import simulate as sim_module
+    from evloc_jax.data import synthetic as sim_module
 
     seen = []
     monkeypatch.setattr(sim_module, "simulate_sequence",

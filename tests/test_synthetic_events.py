@@ -5,7 +5,8 @@ import pytest
 
 from evloc_jax.data.synthetic import SimulationConfig
 from evloc_jax.data.synthetic.events import EventCamera
-from evloc_jax.data.synthetic.simulate import build_world, simulate_camera
+from evloc_jax.data.synthetic.render_loop import simulate_camera
+from evloc_jax.data.synthetic.world import build_world
 
 
 def _camera(h=2, w=3, **kw):
@@ -106,9 +107,9 @@ def test_events_lie_on_intensity_edges():
     assert stats["max_log_change"] <= cfg.contrast * cfg.max_log_step + 1e-9
     assert stats["floor_intervals"] <= 0.2 * stats["intervals"], stats
     assert t.size > 500
-    from evloc_jax.data.synthetic.simulate import _render_fn
+    from evloc_jax.data.synthetic.render_loop import render_fn
 
-    render = _render_fn(world, cfg, np.eye(4))
+    render = render_fn(world, cfg, np.eye(4))
     scores = []
     for t_c in (100_000, 200_000, 300_000):
         L = render(t_c)

@@ -8,7 +8,7 @@ import pytest
 
 from evloc_jax import cli
 from evloc_jax.data.synthetic import SimulationConfig, build_world, simulate_sequence
-from evloc_jax.data.synthetic import simulate as simulate_mod
+from evloc_jax.data.synthetic import sequence as sequence_mod
 from evloc_jax.data.synthetic.writer import read_pcd_xyz
 
 TINY = SimulationConfig(width=64, height=48, duration=0.3, map_spacing=0.15)
@@ -173,7 +173,7 @@ def test_interrupted_run_leaves_no_files(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(simulate_mod.writer, "write_pcd", boom)  # dies after both h5 files
+    monkeypatch.setattr(sequence_mod.writer, "write_pcd", boom)  # dies after both h5 files
     cfg = SimulationConfig(width=32, height=24, duration=0.2, right_camera=False, grayscale=False)
     with pytest.raises(KeyboardInterrupt):
         simulate_sequence(tmp_path, "cut", cfg, seed=0)

@@ -8,7 +8,8 @@ import pytest
 from evloc_jax.data.synthetic import SimulationConfig
 from evloc_jax.data.synthetic.refine import refine_interval, tile_pixels, to_tiles
 from evloc_jax.data.synthetic.render import render_log_intensity, render_tiles, scene_arrays
-from evloc_jax.data.synthetic.simulate import _render_fn, _tile_render_fn, build_world, simulate_camera
+from evloc_jax.data.synthetic.render_loop import render_fn, simulate_camera, tile_render_fn
+from evloc_jax.data.synthetic.world import build_world
 
 CFG = SimulationConfig(width=40, height=36, duration=0.1, right_camera=False, grayscale=False,
                        noise_rate_hz=0.0, refine_tile_px=16)
@@ -32,7 +33,7 @@ def test_tiles_at_their_own_poses_equal_full_renders():
 def test_refinement_keeps_every_pixel_within_one_step():
     cfg = dataclasses.replace(CFG, width=64, height=48)
     world = build_world(cfg, 3)
-    render, render_t = _render_fn(world, cfg, np.eye(4)), _tile_render_fn(world, cfg, np.eye(4))
+    render, render_t = render_fn(world, cfg, np.eye(4)), tile_render_fn(world, cfg, np.eye(4))
     valid = (tile_pixels(48, 64, 16) >= 0).reshape(-1, 16, 16)
     t0, t1 = 40_000, 50_000
     F0, F1 = (to_tiles(render(t).astype(np.float32), 16) for t in (t0, t1))
@@ -128,7 +129,7 @@ def test_parallel_cameras_give_the_sequential_events(processes):
     """``simulate_cameras`` (one thread or one process per camera) hands each sink exactly the
     batches that the camera gives when simulated alone, and re-raises a camera's error and a
     sink's."""
-    from evloc_jax.data.synthetic.simulate import simulate_cameras
+    from evloc_jax.data.synthetic.schedule import simulate_cameras
 
     cfg = dataclasses.replace(CFG, duration=0.1, right_camera=True)
     world = build_world(cfg, 3)
@@ -164,7 +165,7 @@ def test_parallel_cameras_give_the_sequential_events(processes):
 
 
 def test_camera_processes_only_for_big_sequences():
-    from evloc_jax.data.synthetic.simulate import use_camera_processes
+    from evloc_jax.data.synthetic.schedule import use_camera_processes
 
     assert use_camera_processes(SimulationConfig(duration=10), 2)  # the 10 s 320 x 240 default
     assert not use_camera_processes(SimulationConfig(duration=10), 1)

@@ -1,4 +1,4 @@
-"""One camera of a sequence simulated in a Python process of its own, for ``simulate_cameras``.
+"""One camera of a sequence simulated in a Python process of its own, for ``schedule.simulate_cameras``.
 
 Why: a camera spends about a third of its time in Python (the bisection's numpy, event
 generation, jit dispatch). Two camera threads of one process wait for each other's GIL, and the
@@ -9,8 +9,9 @@ events, and the files, are byte-identical.
 Protocol: the parent writes one pickle ``(world, config, T_off, rng)`` to the child's stdin; the
 child writes a stream of pickles to its stdout: ``("batch", EventBatch, t_us)`` for each coarse
 interval, then ``("done", stats, None)`` or ``("error", exception, traceback text)``. The child's
-own prints (and C-level output) go to stderr, so they cannot corrupt the stream. Run as
-``python -m evloc_jax.data.synthetic.camera_process``; never imported by the package itself.
+own prints (and C-level output) go to stderr, so they cannot corrupt the stream. The child runs
+as ``python -m evloc_jax.data.synthetic.camera_process`` and imports only the render loop
+(``render_loop.simulate_camera``), never the scheduling or the writing.
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ def _main() -> None:
     os.dup2(2, 1)  # anything else written to fd 1 (prints, C libraries) lands on stderr
     sys.stdout = sys.stderr
     world, config, T_off, rng = pickle.load(sys.stdin.buffer)
-    from evloc_jax.data.synthetic.simulate import simulate_camera
+    from evloc_jax.data.synthetic.render_loop import simulate_camera
 
     def sink(batch, t_us) -> None:
         pickle.dump(("batch", batch, t_us), out, protocol=_PROTOCOL)

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from evloc_jax.data.synthetic.config import SimulationConfig
-    from evloc_jax.data.synthetic.simulate import build_world, simulate_sequence
+    from evloc_jax.data.synthetic import build_world, simulate_sequence
 
     if args.sequences < 1:
         raise ValueError(f"--sequences {args.sequences}: give at least 1")
