@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
-    from evloc_jax.data.synthetic.writer import read_pcd_xyz
+    from evloc_jax.data.pcd import read_pcd
 
     out = Path(args.out)
     cfg = SimulationConfig(width=args.width, height=args.height, duration=args.duration, right_camera=False)
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
         intr = f["prophesee/left/calib/intrinsics"][()]
         w, h = (int(v) for v in f["prophesee/left/calib/resolution"][()])
         Ln, ts, idx = g["Ln_T_L0"][()], g["ts"][()], g["ts_map_prophesee_left"][()]
-    pts = read_pcd_xyz(pcd).astype(np.float64)
+    pts = read_pcd(pcd).astype(np.float64)
     for i in args.pose if args.pose else range(1, len(ts)):
         start = int(np.searchsorted(ev["t"], ts[i] - 100_000, side="right"))  # window (t - 100 ms, t]
         stop = int(np.searchsorted(ev["t"], ts[i], side="right"))

@@ -172,6 +172,44 @@ def test_pcd_ascii_binary_compressed(tmp_path):
         read_pcd(tmp_path / "t.pcd")
 
 
+
+def test_binary_pcd_bytes_and_round_trip(tmp_path):
+    """The exact bytes of a binary x y z PCD (the simulator's maps are written so): the v0.7
+    header, then little-endian float32 rows; float64 input is rounded to float32."""
+    pts = np.array([[1.0, -2.5, 3.25], [0.1, 1e-3, -7.0]])
+    write_pcd(tmp_path / "m.pcd", pts)
+    head = (b"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\n"
+            b"TYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\n"
+            b"DATA binary\n")
+    body = b"".join(struct.pack("<fff", *row) for row in pts)
+    assert (tmp_path / "m.pcd").read_bytes() == head + body
+    back = read_pcd(tmp_path / "m.pcd")
+    assert back.dtype == np.float32
+    np.testing.assert_array_equal(back, pts.astype(np.float32))
+    write_pcd(tmp_path / "e.pcd", np.zeros((0, 3)))
+    assert (tmp_path / "e.pcd").read_bytes() == head.replace(b" 2\n", b" 0\n")
+    assert read_pcd(tmp_path / "e.pcd").shape == (0, 3)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e.pcd", "m.pcd"]
+
+
+def test_failed_pcd_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    from evloc_jax.data import pcd
+
+    old = np.ones((3, 3))
+    write_pcd(tmp_path / "m.pcd", old)
+    before = (tmp_path / "m.pcd").read_bytes()
+    with pytest.raises(ValueError, match="'bogus'"):
+        write_pcd(tmp_path / "m.pcd", np.zeros((5, 3)), data="bogus")
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(pcd.np, "savetxt", boom)
+    with pytest.raises(OSError, match="disk full"):
+        write_pcd(tmp_path / "m.pcd", np.zeros((5, 3)), data="ascii")
+    assert [p.name for p in tmp_path.iterdir()] == ["m.pcd"]
+    assert (tmp_path / "m.pcd").read_bytes() == before
+
 def test_voxel_downsample_against_loop():
     rng = np.random.default_rng(2)
     pts = rng.uniform(-1, 1, (400, 3))

@@ -7,7 +7,7 @@ import pytest
 
 from evloc_jax.data.synthetic import SimulationConfig, build_world, simulate_sequence
 from evloc_jax.data.synthetic.render import render_depth, scene_arrays
-from evloc_jax.data.synthetic.writer import read_pcd_xyz
+from evloc_jax.data.pcd import read_pcd
 
 CFG = SimulationConfig(width=128, height=96, duration=0.2, right_camera=False, noise_rate_hz=0.0,
                        grayscale=False, map_spacing=0.02, map_noise=0.003,
@@ -72,7 +72,7 @@ def aligned(tmp_path_factory):
         ev = {k: f[f"prophesee/left/{k}"][()] for k in ("x", "y", "t")}
         T_C_L = f["ouster/calib/T_to_prophesee_left"][()]
         Ln, ts = g["Ln_T_L0"][()], g["ts"][()]
-    return ev, T_C_L, Ln, ts, read_pcd_xyz(paths.global_pcd).astype(np.float64)
+    return ev, T_C_L, Ln, ts, read_pcd(paths.global_pcd).astype(np.float64)
 
 
 def test_map_lines_up_with_events_and_not_when_rotated(aligned):

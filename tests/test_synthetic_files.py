@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from evloc_jax import cli
+from evloc_jax.data.pcd import read_pcd
 from evloc_jax.data.synthetic import SimulationConfig, build_world, simulate_sequence
 from evloc_jax.data.synthetic import sequence as sequence_mod
-from evloc_jax.data.synthetic.writer import read_pcd_xyz
 
 TINY = SimulationConfig(width=64, height=48, duration=0.3, map_spacing=0.15)
 
@@ -119,7 +119,7 @@ def test_frames_chain_map_to_the_rendering_camera(seq):
         want_r = (np.linalg.inv(T_W_C[i] @ world.T_Cl_Cr) @ np.c_[X_W, np.ones(3)].T).T[:, :3]
         np.testing.assert_allclose(right, want_r, atol=1e-9)
     # the map lies on the scene's surfaces and the method.md §2 crop box keeps what the camera sees
-    pts = read_pcd_xyz(seq.global_pcd).astype(np.float64)
+    pts = read_pcd(seq.global_pcd).astype(np.float64)
     assert pts.shape[0] > 1000
     X_Li = (Ln[2][:3, :3] @ pts.T).T + Ln[2][:3, 3]
     crop = (X_Li[:, 0] > -1) & (X_Li[:, 0] < 10) & (X_Li[:, 1] > -5) & (X_Li[:, 1] < 5)
@@ -173,7 +173,7 @@ def test_interrupted_run_leaves_no_files(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(sequence_mod.writer, "write_pcd", boom)  # dies after both h5 files
+    monkeypatch.setattr(sequence_mod, "write_pcd", boom)  # dies after both h5 files
     cfg = SimulationConfig(width=32, height=24, duration=0.2, right_camera=False, grayscale=False)
     with pytest.raises(KeyboardInterrupt):
         simulate_sequence(tmp_path, "cut", cfg, seed=0)
@@ -204,7 +204,7 @@ def test_the_m3ed_reader_reads_a_simulated_sequence(seq):
         local = s.local_map(2, "left")
         world = build_world(TINY, 1)
         T_W_C = world.flight.camera_poses(np.array([0.0, 0.2]))
-        X_L0 = read_pcd_xyz(seq.global_pcd).astype(np.float64)
+        X_L0 = read_pcd(seq.global_pcd).astype(np.float64)
         X_W = X_L0 @ (T_W_C[0] @ world.T_C_L)[:3, :3].T + (T_W_C[0] @ world.T_C_L)[:3, 3]
         T_L2_W = np.linalg.inv(T_W_C[1] @ world.T_C_L)  # the true LiDAR frame at pose 2
         X_L2 = X_W @ T_L2_W[:3, :3].T + T_L2_W[:3, 3]

@@ -137,7 +137,13 @@ def read_pcd(path: str | os.PathLike) -> np.ndarray:
 
 def write_pcd(path: str | os.PathLike, points: np.ndarray, *, intensity: np.ndarray | None = None,
               data: str = "binary") -> None:
-    """Write (N, 3) points (+ optional (N,) intensity) as a float32 PCD, atomically."""
+    """Write (N, 3) points (+ optional (N,) intensity) as a float32 PCD v0.7, atomically.
+
+    ``data="binary"``: the header below, then one little-endian float32 row per point (x y z
+    [intensity]); the simulator's maps are written this way. The file is written to
+    ``<path>.tmp`` and renamed; an error on the way removes the temporary file."""
+    if data not in ("binary", "ascii"):
+        raise ValueError(f"write_pcd: data must be 'binary' or 'ascii', got {data!r}")
     points = np.asarray(points, dtype=np.float32)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N, 3), got {points.shape}")
@@ -146,7 +152,7 @@ def write_pcd(path: str | os.PathLike, points: np.ndarray, *, intensity: np.ndar
     if intensity is not None:
         cols.append(np.asarray(intensity, np.float32).reshape(-1, 1))
         names.append("intensity")
-    table = np.ascontiguousarray(np.concatenate(cols, axis=1), dtype=np.float32)
+    table = np.ascontiguousarray(np.concatenate(cols, axis=1), dtype="<f4")
     n, k = table.shape
     head = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
             f"FIELDS {' '.join(names)}\nSIZE {' '.join(['4'] * k)}\nTYPE {' '.join(['F'] * k)}\n"
@@ -154,12 +160,13 @@ def write_pcd(path: str | os.PathLike, points: np.ndarray, *, intensity: np.ndar
             f"POINTS {n}\nDATA {data}\n")
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(head.encode("ascii"))
-        if data == "binary":
-            f.write(table.tobytes())
-        elif data == "ascii":
-            np.savetxt(f, table, fmt="%.9g")
-        else:
-            raise ValueError(f"write_pcd: data must be 'binary' or 'ascii', got {data!r}")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(head.encode("ascii"))
+            if data == "binary":
+                f.write(table.tobytes())
+            else:
+                np.savetxt(f, table, fmt="%.9g")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

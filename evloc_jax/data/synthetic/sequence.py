@@ -8,7 +8,7 @@ the LiDAR frame at t = 0. Written keys:
                      /ovc/ts_map_prophesee_left_t (optional grayscale frames)
   <name>_pose_gt.h5  Ln_T_L0, Cn_T_C0 (N, 4, 4) float64, ts (N,) int64 us,
                      ts_map_prophesee_left (N,) uint64 = index of the first left event with t >= ts
-  <name>_global.pcd  map points in L0, binary float32 x y z
+  <name>_global.pcd  map points in L0, binary float32 x y z (``data.pcd.write_pcd``)
 so that camera-frame points at pose i are ``T_C_L @ Ln_T_L0[i] @ X_L0``.
 """
 
@@ -21,6 +21,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from evloc_jax.data.pcd import write_pcd
 from evloc_jax.data.synthetic import writer
 from evloc_jax.data.synthetic.config import SimulationConfig
 from evloc_jax.data.synthetic.render_loop import render_fn
@@ -106,7 +107,7 @@ def _write_all(world: World, config: SimulationConfig, seed: int, paths: Sequenc
         writer.put(f, "Cn_T_C0", Cn_T_C0.astype(np.float64))
         writer.put(f, "ts", ts)
         writer.put(f, "ts_map_prophesee_left", ts_map.astype(np.uint64))
-    writer.write_pcd(paths.global_pcd, map_points(world, config, rng_map))
+    write_pcd(paths.global_pcd, map_points(world, config, rng_map))
 
 
 def _write_grayscale(f, world: World, config: SimulationConfig, ts: np.ndarray, ts_map: np.ndarray) -> None:

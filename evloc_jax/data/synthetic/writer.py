@@ -1,4 +1,4 @@
-"""Deterministic writers for the M3ED layout (method.md §13): HDF5 event streams, poses, binary PCD.
+"""Deterministic HDF5 writers for the M3ED layout (method.md §13): event streams, calibration, poses.
 
 Every dataset is created with fixed settings (lzf, fixed chunk sizes, ``track_times=False``) and
 the file with a fixed ``libver``, so the same content gives byte-identical files. Compressed
@@ -166,25 +166,3 @@ class EventWriter:
         put(self.group, "ms_map_idx", self.ms.result(), compress=True)
         return self.extra.result()
 
-
-def write_pcd(path: Path, points: np.ndarray) -> None:
-    """Binary PCD v0.7 with FIELDS x y z (float32, little-endian), one row per point."""
-    pts = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 3))
-    n = len(pts)
-    header = (
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\n"
-        f"TYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\n"
-        "DATA binary\n"
-    )
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(pts.tobytes())
-
-
-def read_pcd_xyz(path: Path) -> np.ndarray:
-    """Read back a binary x y z float32 PCD written by ``write_pcd`` (for tests and previews)."""
-    raw = Path(path).read_bytes()
-    end = raw.index(b"DATA binary\n") + len(b"DATA binary\n")
-    header = raw[:end].decode("ascii")
-    n = int(next(line.split()[1] for line in header.splitlines() if line.startswith("POINTS")))
-    return np.frombuffer(raw[end:], dtype="<f4").reshape(n, 3)
