@@ -8,8 +8,8 @@ the evaluation (``pose.evaluate``) writes the table, ``samples.csv``, ``summary.
 
 The network and data settings come from the checkpoint's own config (an orbax checkpoint saves
 it; a ``.pth`` uses the TOML of the same stem beside it, or ``--config``). The simulated camera
-and flight are ``data.synthetic.presets.SMALL_SENSOR``, those of the shipped checkpoint's
-training data.
+and flight are the ``"small"`` preset (``data.synthetic.presets``), those of the shipped
+checkpoint's training data.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from evloc_jax.data.synthetic.presets import SMALL_SENSOR
+from evloc_jax.data.synthetic.presets import simulation_config
 
 HELP = "simulate a small held-out sequence and localise it with the shipped checkpoint"
 
@@ -37,11 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="evloc_demo", help="output folder (default ./evloc_demo)")
     parser.add_argument("--seed", type=int, default=2024,
                         help="seed of the simulated sequence and its perturbations (held out)")
-    parser.add_argument("--width", type=int, default=SMALL_SENSOR["width"],
+    parser.add_argument("--width", type=int, default=simulation_config("small").width,
                         help="image width, px (default: the shipped checkpoint's training camera)")
-    parser.add_argument("--height", type=int, default=SMALL_SENSOR["height"], help="image height, px")
+    parser.add_argument("--height", type=int, default=simulation_config("small").height,
+                        help="image height, px")
     parser.add_argument("--duration", type=float, default=DEMO_DURATION,
-                        help=f"seconds simulated ({SMALL_SENSOR['pose_rate_hz']:.0f} poses per second)")
+                        help=f"seconds simulated ({simulation_config('small').pose_rate_hz:.0f} poses "
+                             "per second)")
     parser.add_argument("--margin", type=int, default=DEMO_MARGIN, help="poses skipped at each end")
     parser.add_argument("--iters", type=int, default=None, help="RAFT iterations (default eval.iters)")
     parser.add_argument("--overlays", type=int, default=4, help="samples drawn as overlays")
@@ -66,11 +68,10 @@ def simulate(out_dir: Path, args, representation: str):
     """Simulate the demo sequence into ``out_dir`` (left camera only); returns its name."""
     from tqdm import tqdm
 
-    from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
+    from evloc_jax.data.synthetic import simulate_sequence
 
-    sensor = {**SMALL_SENSOR, "width": args.width, "height": args.height,
-              "grayscale": representation == "grayscale"}
-    sim = SimulationConfig(**sensor, duration=args.duration, right_camera=False)
+    sim = simulation_config("small", {"width": args.width, "height": args.height, "duration": args.duration,
+                                      "grayscale": representation == "grayscale", "right_camera": False})
     with tqdm(total=sim.duration, disable=args.no_progress, desc="simulate",
               unit="s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}]") as bar:
         def advance(ds):  # float steps can sum past the total: clamp (tqdm warns otherwise)

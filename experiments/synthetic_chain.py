@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
-WHOLE_SENSOR = "[128, 160]"  # (H, W) of SMALL_SENSOR: the crop of stages 4.. and of the export
+WHOLE_SENSOR = "[128, 160]"  # (H, W) of the "small" simulator preset: the crop of stages 4.. and of the export
 
 
 def scenes(numbers) -> list[str]:

@@ -26,7 +26,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from evloc_jax.data.synthetic.presets import SMALL_SENSOR as SENSOR  # noqa: E402
+from evloc_jax.data.synthetic.presets import simulation_config  # noqa: E402
+
+SENSOR = simulation_config("small")  # the shipped checkpoint's camera and flight
 BIAS = dict(gt_offset_deg=1.0, gt_offset_m=0.05)
 
 # name -> (seed, duration s, right camera, extra SimulationConfig fields)
@@ -47,10 +49,9 @@ GROUPS = {"train": [f"synth_train_{k}" for k in range(60)],
 
 def simulate(out: str, names, sensor: dict | None = None) -> None:
     """Write the named sequences into ``out`` (kept when all three files exist); ``sensor``
-    replaces fields of ``SMALL_SENSOR`` (e.g. ``focal_ratio``)."""
+    replaces fields of the ``"small"`` preset (e.g. ``focal_ratio``)."""
     from pathlib import Path
 
-    from evloc_jax.data.synthetic.config import SimulationConfig
     from evloc_jax.data.synthetic import simulate_sequence
 
     unknown = [n for n in names if n not in SEQUENCES]
@@ -63,8 +64,8 @@ def simulate(out: str, names, sensor: dict | None = None) -> None:
         if all(f.exists() for f in files):
             print(f"{name}: kept")
             continue
-        cfg = SimulationConfig(**{**SENSOR, **(sensor or {})}, duration=duration,
-                               right_camera=right, **extra)
+        cfg = simulation_config("small", {**(sensor or {}), "duration": duration, "right_camera": right,
+                                          **extra})
         t0, report = time.time(), {}
         simulate_sequence(out, name, cfg, seed, report=report)
         events = ", ".join(f"{c} {r['events']} events" for c, r in report.items())
@@ -76,13 +77,13 @@ def main() -> int:
     p.add_argument("--out", default="data/synthetic", help="folder of the sequences")
     p.add_argument("--only", default="test,val,train,biased",
                    help="groups: train, test, val, biased, more (not in the default)")
-    p.add_argument("--focal-ratio", type=float, default=SENSOR["focal_ratio"],
-                   help=f"focal length / width (default {SENSOR['focal_ratio']}: the shipped "
+    p.add_argument("--focal-ratio", type=float, default=SENSOR.focal_ratio,
+                   help=f"focal length / width (default {SENSOR.focal_ratio}: the shipped "
                         "checkpoint's camera; 1.6: the sixth session's focal-256 trial)")
-    p.add_argument("--map-spacing", type=float, default=SENSOR["map_spacing"],
-                   help=f"LiDAR map point spacing, m (default {SENSOR['map_spacing']})")
-    p.add_argument("--texture-contrast", type=float, default=SENSOR["texture_contrast"],
-                   help=f"contrast of the face textures in [0, 1] (default {SENSOR['texture_contrast']}: "
+    p.add_argument("--map-spacing", type=float, default=SENSOR.map_spacing,
+                   help=f"LiDAR map point spacing, m (default {SENSOR.map_spacing})")
+    p.add_argument("--texture-contrast", type=float, default=SENSOR.texture_contrast,
+                   help=f"contrast of the face textures in [0, 1] (default {SENSOR.texture_contrast}: "
                         "plain faces; 0.3: data version 2 of the second to sixth sessions)")
     a = p.parse_args()
     groups = [g.strip() for g in a.only.split(",")]

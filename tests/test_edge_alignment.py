@@ -315,7 +315,7 @@ def test_edge_alignment_options_and_config_errors():
 
 @pytest.mark.slow
 def test_evaluate_with_edge_alignment_on_a_simulated_sequence(tmp_path):
-    """``eval.edge_align`` in ``evaluate`` on the simulator's events (SMALL_SENSOR, plain faces):
+    """``eval.edge_align`` in ``evaluate`` on the simulator's events (the "small" preset, plain faces):
     a flow predictor that moves every depth pixel only 60 % of the way leaves ~40 % of each
     perturbation after PnP (median ~2 deg here); aligning the map's edges with the events lowers
     the median rotation error (to ~1.6 deg in this scene: the gain depends on the scene, see
@@ -325,11 +325,11 @@ def test_evaluate_with_edge_alignment_on_a_simulated_sequence(tmp_path):
     from test_evaluate import dense_oracle, write_toml
 
     from evloc_jax.config import load_config
-    from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
-    from evloc_jax.data.synthetic.presets import SMALL_SENSOR
+    from evloc_jax.data.synthetic import simulate_sequence
+    from evloc_jax.data.synthetic.presets import simulation_config
     from evloc_jax.pose.evaluate import evaluate
 
-    sim = SimulationConfig(**SMALL_SENSOR, duration=1.5, right_camera=False)
+    sim = simulation_config("small", {"duration": 1.5, "right_camera": False})
     simulate_sequence(tmp_path / "data", "edges", sim, seed=7)
     data = {"root": str(tmp_path / "data"), "train_sequences": ["edges"], "test_sequence": "edges",
             "margin": 3, "crop": [H, W], "representation": "ts", "batch_size": 4,

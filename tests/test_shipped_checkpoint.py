@@ -19,7 +19,7 @@ def test_shipped_checkpoint_is_small_and_matches_its_config():
     assert DEFAULT_CKPT.is_file(), f"{DEFAULT_CKPT} is missing from the checkout"
     assert DEFAULT_CKPT.stat().st_size < 6e6
     cfg = load_config(DEFAULT_CKPT.with_suffix(".toml"))
-    assert cfg.data.crop == (128, 160)  # the whole SMALL_SENSOR, as the last stages trained
+    assert cfg.data.crop == (128, 160)  # the whole "small" preset camera, as the last stages trained
     state = release.read_state_dict(DEFAULT_CKPT)
     floats = [v for v in state.values() if np.issubdtype(v.dtype, np.floating)]
     assert floats and all(v.dtype == np.float16 for v in floats)  # exported in float16

@@ -38,12 +38,12 @@ def test_sensor_flags_reach_the_simulator_and_bad_groups_fail(tmp_path, monkeypa
     assert name == "synth_val_0" and seed == sd.SEQUENCES["synth_val_0"][0]
     assert cfg.focal_ratio == 1.25 and cfg.map_spacing == 0.05
     assert cfg.intrinsics[0] == 1.25 * cfg.width
-    assert cfg.width == sd.SENSOR["width"] and cfg.texture_contrast == sd.SENSOR["texture_contrast"]
+    assert cfg.width == sd.SENSOR.width and cfg.texture_contrast == sd.SENSOR.texture_contrast
     seen.clear()
     monkeypatch.setattr(sys, "argv", ["synthetic_data.py", "--out", str(tmp_path), "--only", "val",
                                       "--texture-contrast", "0.3"])
     assert sd.main() == 0
-    assert seen[0][1].texture_contrast == 0.3 and seen[0][1].focal_ratio == sd.SENSOR["focal_ratio"]
+    assert seen[0][1].texture_contrast == 0.3 and seen[0][1].focal_ratio == sd.SENSOR.focal_ratio
     monkeypatch.setattr(sys, "argv",
                         ["synthetic_data.py", "--out", str(tmp_path), "--only", "vall"])
     with pytest.raises(SystemExit) as exc:
