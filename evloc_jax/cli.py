@@ -16,7 +16,7 @@ import sys
 # name -> module; listed in the order a newcomer meets them
 COMMANDS = {
     "demo": "evloc_jax.demo",
-    "simulate": "evloc_jax.data.synthetic.command",
+    "simulate": "evloc_jax.commands.simulate",
     "preprocess": "evloc_jax.data.preprocess",
     "train": "evloc_jax.training.command",
     "evaluate": "evloc_jax.pose.evaluate_command",

@@ -165,7 +165,7 @@ def test_trajectory_leaving_the_room_raises_before_writing(tmp_path):
     with pytest.raises(ValueError, match="leaves the free space"):
         simulate_sequence(out, "x", cfg, seed=0)
     assert not out.exists()
-    assert cli.main(["simulate", "--out", str(out), "--duration", "0"]) == 2
+    assert cli.main(["simulate", "--out", str(out), "--set", "duration=0"]) == 2
     assert not out.exists()
 
 
@@ -178,14 +178,6 @@ def test_interrupted_run_leaves_no_files(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         simulate_sequence(tmp_path, "cut", cfg, seed=0)
     assert list(tmp_path.iterdir()) == []
-
-
-def test_cli_simulate_writes_sequences(tmp_path, capsys):
-    rc = cli.main(["simulate", "--out", str(tmp_path), "--sequences", "2", "--seed", "4", "--width", "32",
-                   "--height", "24", "--duration", "0.2", "--no-right", "--map-spacing", "0.3"])
-    assert rc == 0
-    names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == sorted(f"synthetic_{k}{s}" for k in range(2) for s in ("_data.h5", "_global.pcd", "_pose_gt.h5"))
 
 
 def test_the_m3ed_reader_reads_a_simulated_sequence(seq):

@@ -70,7 +70,7 @@ def test_cycle_finder_finds_a_cycle(tmp_path):
 def test_no_import_cycles_and_one_job_per_module():
     graph = import_graph(ROOT, PKG)
     assert find_cycle(graph) is None, find_cycle(graph)
-    assert "simulate" not in graph
+    assert "simulate" not in graph and "command" not in graph  # evloc simulate: commands/simulate.py
     assert graph["camera_process"] == {"render_loop"}  # the worker never imports the scheduling
     assert graph["render_loop"] >= {"world"} and not graph["render_loop"] & {"schedule", "sequence", "writer"}
     assert graph["schedule"] >= {"camera_process", "render_loop"} and "sequence" not in graph["schedule"]

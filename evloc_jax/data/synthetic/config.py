@@ -73,10 +73,10 @@ class SimulationConfig:
                 raise ValueError(f"SimulationConfig: {what}; {fix}")
 
         need(self.width > 0 and self.height > 0, f"resolution {self.width}x{self.height} is not positive",
-             "give --width and --height > 0")
+             "give width and height > 0")
         need(self.width >= 16 and self.height >= 16, f"resolution {self.width}x{self.height} is too small",
              "use at least 16 x 16 pixels")
-        need(self.duration > 0, f"duration {self.duration} s is not positive", "give --duration > 0")
+        need(self.duration > 0, f"duration {self.duration} s is not positive", "give duration > 0")
         need(self.focal_ratio > 0, f"focal_ratio {self.focal_ratio} is not positive", "use e.g. 0.8")
         need(self.baseline > 0 or not self.right_camera, f"baseline {self.baseline} m", "use > 0")
         need(self.contrast > 0, f"contrast threshold {self.contrast} is not positive", "use e.g. 0.2")

@@ -40,9 +40,8 @@ PRESETS: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
 })
 
 DESCRIPTIONS: Mapping[str, str] = types.MappingProxyType({
-    "default": "SimulationConfig's defaults: 320 x 240 px, two cameras, 2 s, textured faces",
-    "small": "the shipped checkpoint's camera and flight: 160 x 128 px, focal 128 px, 20 poses/s, "
-             "plain faces, 3.5 cm map",
+    "default": "SimulationConfig's defaults (the fields below)",
+    "small": "the camera, flight and scenes the shipped checkpoint was trained on (and the demo's)",
 })
 
 _TRUE = ("true", "yes", "on", "1")

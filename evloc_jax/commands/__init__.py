@@ -1,0 +1,1 @@
+"""evloc_jax.commands"""
