@@ -13,7 +13,7 @@ import sys
 # name -> module; listed in the order a newcomer meets them
 COMMANDS = {
     "demo": "evloc_jax.commands.demo",
-    "simulate": "evloc_jax.data.synthetic.command",
+    "simulate": "evloc_jax.commands.simulate",
     "preprocess": "evloc_jax.commands.preprocess",
     "train": "evloc_jax.commands.train",
     "evaluate": "evloc_jax.commands.evaluate",

@@ -360,7 +360,6 @@ def test_library_localize_evaluate_and_the_command_give_the_same_pose(tiny_set, 
     ``evloc evaluate`` (its CSV, and ``evaluate``'s records) and ``evloc localize`` on the same
     frame and map give the same pose, with two passes and the edge alignment on (so every step
     of the pipeline is in the comparison)."""
-    import dataclasses
 
     from evloc_jax.cli import main
     from evloc_jax.data.samples import SampleSource
