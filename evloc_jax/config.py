@@ -128,11 +128,28 @@ def apply_override(raw: dict, override: str) -> None:
                          f"<{'|'.join(SECTIONS)}>.<name>")
 
 
+# the experiment files shipped with the package (configs/ in a checkout links here)
+PACKAGED = Path(__file__).resolve().parent / "configs"
+
+
+def config_path(name: str | os.PathLike) -> Path:
+    """``name`` when it is a file; else the packaged experiment file of that name (with or
+    without ``.toml``, e.g. ``m3ed_falcon_indoor_tsts``); else FileNotFoundError."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    packaged = PACKAGED / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
+    if path.parent == Path(".") or path.parent.name == "configs":
+        if packaged.is_file():
+            return packaged
+    shipped = ", ".join(sorted(p.stem for p in PACKAGED.glob("*.toml")))
+    raise FileNotFoundError(f"config file {path} does not exist (the shipped experiments: {shipped})")
+
+
 def load_config(path: str | os.PathLike, overrides=()) -> Config:
-    """Read a TOML experiment file, apply ``section.key=value`` overrides, validate."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
+    """Read a TOML experiment file (a path, or the name of a shipped one), apply
+    ``section.key=value`` overrides, validate."""
+    path = config_path(path)
     try:
         raw = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:

@@ -10,8 +10,8 @@ check is ever skipped silently. ``EVLOC_SHARED`` may point elsewhere.
 
 from __future__ import annotations
 
-import os
 import json
+import os
 from pathlib import Path
 from typing import NamedTuple
 

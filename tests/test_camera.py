@@ -4,8 +4,15 @@ import jax
 import numpy as np
 import pytest
 
-from evloc_jax.geometry.camera import (Intrinsics, back_project, check_intrinsics, crop, mirror,
-                                       project, undistort_pixels)
+from evloc_jax.geometry.camera import (
+    Intrinsics,
+    back_project,
+    check_intrinsics,
+    crop,
+    mirror,
+    project,
+    undistort_pixels,
+)
 
 INTR = Intrinsics(600.0, 610.0, 640.0, 360.0)
 

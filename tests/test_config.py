@@ -4,8 +4,15 @@ from pathlib import Path
 
 import pytest
 
-from evloc_jax.config import (Config, config_from_dict, config_to_dict, diff_configs, load_config,
-                              read_saved_config, save_config)
+from evloc_jax.config import (
+    Config,
+    config_from_dict,
+    config_to_dict,
+    diff_configs,
+    load_config,
+    read_saved_config,
+    save_config,
+)
 from evloc_jax.data.config import DataConfig
 from evloc_jax.models.config import RAFTConfig
 from evloc_jax.training.config import TrainConfig
@@ -205,3 +212,28 @@ def test_sections_are_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         TrainConfig().lr = 1.0  # type: ignore[misc]
     assert DataConfig().representation == "tsts"
+
+
+def test_shipped_experiments_load_by_name_from_anywhere(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no configs/ folder here: the packaged files are found by name
+    assert load_config("synthetic_tiny").data.crop == (32, 48)
+    assert load_config("configs/m3ed_falcon_indoor_voxel.toml").model.event_channels == 10
+    with pytest.raises(FileNotFoundError, match="the shipped experiments: .*synthetic_small"):
+        load_config("synthetic_typo")
+
+
+@pytest.mark.slow
+def test_the_wheel_ships_the_configs_and_the_demo_checkpoint(tmp_path):
+    """What the README promises after `pip install`: every experiment file and the shipped
+    checkpoint with its config are inside the built wheel."""
+    import subprocess
+    import sys
+    import zipfile
+
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q",
+                    "-w", str(tmp_path), str(root)], check=True, timeout=600)
+    names = set(zipfile.ZipFile(next(tmp_path.glob("evloc_jax-*.whl"))).namelist())
+    expected = {f"evloc_jax/configs/{p.name}" for p in CONFIGS}
+    expected |= {"evloc_jax/assets/demo_small.pth", "evloc_jax/assets/demo_small.toml"}
+    assert len(CONFIGS) >= 10 and expected <= names, sorted(expected - names)

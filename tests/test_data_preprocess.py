@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import data_config, write_tiny_m3ed
 from evloc_jax.data import cache
 from evloc_jax.data.m3ed import M3EDSequence
 from evloc_jax.data.preprocess import preprocess
-from conftest import data_config
-from conftest import write_tiny_m3ed
 
 
 def _count_frame(w, h, wd):

@@ -8,10 +8,10 @@ import h5py
 import numpy as np
 import pytest
 
+from conftest import KALIBR, write_tiny_m3ed, write_tiny_mvsec
 from evloc_jax.data.m3ed import M3EDSequence
 from evloc_jax.data.mvsec import MVSECSequence, parse_kalibr_yaml, voxel_downsample
 from evloc_jax.data.pcd import _lzf_decompress, read_pcd, read_pcd_fields, write_pcd
-from conftest import KALIBR, write_tiny_m3ed, write_tiny_mvsec
 
 
 def test_m3ed_windows_poses_intrinsics(tmp_path):

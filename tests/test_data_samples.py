@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
+from conftest import data_config
 from evloc_jax.data import augment
 from evloc_jax.data.samples import EmptyViewError, SampleSource, assemble
-from evloc_jax.data.splits import load_test_perturbations, pose_range, train_perturbation, train_ids
-from conftest import data_config
+from evloc_jax.data.splits import load_test_perturbations, pose_range, train_ids, train_perturbation
 
 H, W = 40, 64
 # the method.md §5 perturbation box of _cfg: tx, ty (m), tz (m, |tz| <= 0.1), rx, ry, rz (rad)
@@ -238,8 +237,8 @@ def test_source_on_a_tiny_m3ed_file(tmp_path):
 
 def test_source_through_the_loader_and_empty_windows(tmp_path):
     pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
-    from evloc_jax.data.pipeline import Loader
     from conftest import write_tiny_m3ed
+    from evloc_jax.data.pipeline import Loader
 
     write_tiny_m3ed(tmp_path, n_events=3)  # 3 events in 1 s: most windows are empty
     src = SampleSource(data_config(tmp_path, train_cameras=("left",)), "train")

@@ -6,9 +6,9 @@ import h5py
 import numpy as np
 import pytest
 
+from conftest import data_config
 from evloc_jax.data.m3ed import M3EDSequence
 from evloc_jax.data.pcd import read_pcd
-from conftest import data_config
 
 pytestmark = pytest.mark.slow  # the simulation takes ~10-25 s on the shared CPU
 

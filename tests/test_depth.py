@@ -149,7 +149,8 @@ def test_unoccluded_scene_keeps_95_percent():
     # A tilted, gently curved surface, sampled at 60% of the pixels with jitter inside each pixel.
     z = 3.0 + 0.02 * uu + 0.01 * vv + 0.2 * np.cos(uu / 15.0)
     keep = rng.uniform(size=(h, w)) < 0.6
-    pts = points_at_pixels(uu[keep] + rng.uniform(0.2, 0.8, keep.sum()), vv[keep] + rng.uniform(0.2, 0.8, keep.sum()), z[keep], intr)
+    pts = points_at_pixels(uu[keep] + rng.uniform(0.2, 0.8, keep.sum()),
+                           vv[keep] + rng.uniform(0.2, 0.8, keep.sum()), z[keep], intr)
     depth, _ = visible_depth_map(pts, np.ones(len(pts), bool), intr, h, w)
     raw, _ = depth_map(pts, np.ones(len(pts), bool), intr, h, w)
     assert (np.asarray(depth) > 0).sum() >= 0.95 * (np.asarray(raw) > 0).sum()
@@ -166,9 +167,11 @@ def test_empty_view_is_valid():
 
 def test_vmap_and_jit_over_a_batch():
     rng = np.random.default_rng(3)
-    pts = np.stack([points_at_pixels(rng.uniform(0, W, 500), rng.uniform(0, H, 500), rng.uniform(1, 5, 500)) for _ in range(3)])
+    pts = np.stack([points_at_pixels(rng.uniform(0, W, 500), rng.uniform(0, H, 500), rng.uniform(1, 5, 500))
+                    for _ in range(3)])
     valid = rng.uniform(size=(3, 500)) > 0.2
-    intr = Intrinsics.from_array(np.array([[60.0, 55.0, 24.5, 19.0], [50.0, 50.0, 20.0, 20.0], [70.0, 60.0, 25.0, 18.0]], np.float32))
+    intr = Intrinsics.from_array(np.array([[60.0, 55.0, 24.5, 19.0], [50.0, 50.0, 20.0, 20.0],
+                                           [70.0, 60.0, 25.0, 18.0]], np.float32))
     fn = jax.jit(jax.vmap(lambda p, m, i: visible_depth_map(p, m, i, H, W)))
     depth, index = fn(pts, valid, intr)
     assert depth.shape == (3, H, W) and index.shape == (3, H, W)

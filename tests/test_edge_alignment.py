@@ -324,7 +324,6 @@ def test_evaluate_with_edge_alignment_on_a_simulated_sequence(tmp_path):
     import dataclasses
 
     from conftest import dense_oracle, write_toml
-
     from evloc_jax.config import load_config
     from evloc_jax.data.synthetic import simulate_sequence
     from evloc_jax.data.synthetic.presets import simulation_config

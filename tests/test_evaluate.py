@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import angle_deg, dense_oracle, MODEL, perturbation_matrices, random_checkpoint, write_toml
+
+from conftest import MODEL, angle_deg, dense_oracle, perturbation_matrices, random_checkpoint, write_toml
 
 W, H, NAME = 64, 48, "tiny_eval"
 
@@ -132,8 +133,8 @@ def test_reference_metric_and_empty_views(tiny_set, tmp_path):
     not in the statistics, no crash."""
     import dataclasses
 
-    from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
     from evloc_jax.evaluation import evaluate
+    from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
 
     cfg = tiny_set["cfg"]
     params = np.asarray(read_perturbations(tiny_set["data"]["test_perturbations"]))
@@ -362,15 +363,14 @@ def test_library_localize_evaluate_and_the_command_give_the_same_pose(tiny_set, 
     of the pipeline is in the comparison)."""
 
     from evloc_jax.cli import main
+    from evloc_jax.config import load_config
+    from evloc_jax.data import cache
     from evloc_jax.data.samples import SampleSource
     from evloc_jax.evaluation import evaluate
     from evloc_jax.evaluation.harness import local_map
     from evloc_jax.geometry.flow_target import initial_view
     from evloc_jax.geometry.se3 import params_to_transform
     from evloc_jax.pose.localize import localize, network_predictor
-
-    from evloc_jax.config import load_config
-    from evloc_jax.data import cache
 
     path, model, variables = tiny_ckpt
     # sparse event frames (a tenth of the pixels), so that the edge alignment has edges to move to

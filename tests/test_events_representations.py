@@ -5,7 +5,14 @@ import numpy as np
 import pytest
 
 from evloc_jax.events import (
-    event_count, event_frame, get_representation, normalize, pad_events, silc, stack_windows, time_surface,
+    event_count,
+    event_frame,
+    get_representation,
+    normalize,
+    pad_events,
+    silc,
+    stack_windows,
+    time_surface,
     voxel_grid,
 )
 

@@ -9,7 +9,8 @@ from evloc_jax.events import EventStream, bucket_size, pad_events, stack_windows
 def _events(n=50, seed=0, h=20, w=30):
     rng = np.random.default_rng(seed)
     t = np.sort(rng.integers(1_000_000, 1_200_000, n)).astype(np.int64)
-    return rng.integers(0, w, n).astype(np.uint16), rng.integers(0, h, n).astype(np.uint16), t, rng.integers(0, 2, n).astype(np.int8)
+    x, y = rng.integers(0, w, n).astype(np.uint16), rng.integers(0, h, n).astype(np.uint16)
+    return x, y, t, rng.integers(0, 2, n).astype(np.int8)
 
 
 def test_m3ed_stream_keeps_values_and_types():

@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-
 from evloc_jax.geometry import se3
 from evloc_jax.geometry.camera import Intrinsics
 from evloc_jax.geometry.depth import visible_depth_map
@@ -115,7 +114,10 @@ def test_float_flow_gradient_matches_finite_differences():
         # NaN in padded (invalid) slots changes neither the flow nor the gradient (no NaN leak).
         pts_nan = pts.at[0].set(jnp.nan).at[7].set(jnp.nan)
         valid_nan = valid.at[0].set(False).at[7].set(False)
-        g_nan = jax.grad(lambda p: jnp.sum(w * target_flow_float(pts_nan, valid_nan, se3.params_to_transform(p), INTR, H, W).flow))(p0)
+        def loss(p):
+            return jnp.sum(w * target_flow_float(pts_nan, valid_nan, se3.params_to_transform(p), INTR, H, W).flow)
+
+        g_nan = jax.grad(loss)(p0)
         assert np.all(np.isfinite(g_nan))
 
 

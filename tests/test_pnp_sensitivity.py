@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from conftest import import_experiment  # tests/ is on sys.path (rootdir)
 
 

@@ -45,7 +45,8 @@ def test_reference_metric_reproduces_the_published_offset(shared_file):
     assert abs(t.mean() - 2.74) < 0.005 and abs(np.median(t) - 2.58) < 0.005  # method.md §11
     assert r.max() < 1e-3  # the conjugated quaternion is an exact inverse rotation
     # Independent expectation: |(I - R) t| per sample.
-    np.testing.assert_allclose(t, 100 * np.linalg.norm(S[:, :3, 3] - np.einsum("nij,nj->ni", S[:, :3, :3], S[:, :3, 3]), axis=1), rtol=1e-4, atol=1e-4)
+    rotated = np.einsum("nij,nj->ni", S[:, :3, :3], S[:, :3, 3])
+    np.testing.assert_allclose(t, 100 * np.linalg.norm(S[:, :3, 3] - rotated, axis=1), rtol=1e-4, atol=1e-4)
 
 
 def test_initial_errors_of_the_authors_test_set(shared_file):

@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import StandIn, synthetic_batches, tiny_config
 
+from conftest import StandIn, synthetic_batches, tiny_config
 from evloc_jax.training.pose_loss import MIN_PIXELS, R_UNIT, T_UNIT, implied_pose_error, pose_loss
 from evloc_jax.training.state import create_train_state, seed_keys
 from evloc_jax.training.steps import make_train_step, select_batch

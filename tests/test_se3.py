@@ -114,7 +114,8 @@ def test_authors_csv_loads(shared_file):
     mvsec = se3.read_perturbations(shared_file("data/init_poses/mvsec_indoor_flying3_5.00_0.50.csv"))
     assert m3ed.shape == (420, 6) and mvsec.shape == (610, 6) and m3ed.dtype == np.float64
     # First row of the file, read independently.
-    first = np.array(open(shared_file("data/init_poses/m3ed_falcon_indoor_flight_3_5.00_0.50.csv")).readlines()[1].split(","), float)
+    lines = shared_file("data/init_poses/m3ed_falcon_indoor_flight_3_5.00_0.50.csv").read_text().splitlines()
+    first = np.array(lines[1].split(","), float)
     np.testing.assert_array_equal(m3ed[0], first[1:])
     for p in (m3ed, mvsec):  # the authors' sets: 5 deg, 0.5 m, z within 10 cm
         assert np.abs(p[:, :2]).max() <= 0.5 and np.abs(p[:, 2]).max() <= 0.1

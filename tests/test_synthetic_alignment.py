@@ -5,9 +5,9 @@ import h5py
 import numpy as np
 import pytest
 
+from evloc_jax.data.pcd import read_pcd
 from evloc_jax.data.synthetic import SimulationConfig, build_world, simulate_sequence
 from evloc_jax.data.synthetic.render import render_depth, scene_arrays
-from evloc_jax.data.pcd import read_pcd
 
 CFG = SimulationConfig(width=128, height=96, duration=0.2, right_camera=False, noise_rate_hz=0.0,
                        grayscale=False, map_spacing=0.02, map_noise=0.003,

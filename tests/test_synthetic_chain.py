@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+
 from conftest import REPO_ROOT, import_experiment  # tests/ is on sys.path (rootdir)
 
 

@@ -92,7 +92,8 @@ def test_worker_entry_point_loads_only_the_render_loop():
 def test_package_import_is_light_and_the_api_loads_on_use():
     assert "numpy" not in _modules_after(f"import {PKG}, {PKG}.presets")  # evloc --help imports presets
     from evloc_jax.data.synthetic import SequencePaths, build_world, simulate_sequence
-    from evloc_jax.data.synthetic.sequence import SequencePaths as P, simulate_sequence as s
+    from evloc_jax.data.synthetic.sequence import SequencePaths as P
+    from evloc_jax.data.synthetic.sequence import simulate_sequence as s
     from evloc_jax.data.synthetic.world import build_world as b
 
     assert (SequencePaths, simulate_sequence, build_world) == (P, s, b)

@@ -8,7 +8,13 @@ import pytest
 
 from evloc_jax.data.synthetic import SimulationConfig
 from evloc_jax.data.synthetic.presets import (
-    DESCRIPTIONS, PRESETS, field_types, format_value, parse_field, simulation_config)
+    DESCRIPTIONS,
+    PRESETS,
+    field_types,
+    format_value,
+    parse_field,
+    simulation_config,
+)
 
 # the camera and flight the shipped checkpoint was trained on, written out in full
 SHIPPED = dict(width=160, height=128, supersample=1, pose_rate_hz=20.0, speed=0.5, min_render_dt_us=1000,

@@ -137,7 +137,7 @@ def test_parallel_cameras_give_the_sequential_events(processes):
     alone = []
     for T_off, seed in cams:
         got = []
-        simulate_camera(world, cfg, T_off, np.random.default_rng(seed), lambda b, t: got.append((t, b)))
+        simulate_camera(world, cfg, T_off, np.random.default_rng(seed), lambda b, t, got=got: got.append((t, b)))
         alone.append(got)
     both = [[], []]
     ds = []

@@ -5,8 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import StandIn, tiny_config
 
+from conftest import StandIn, tiny_config
 from evloc_jax.training.checkpoint import Checkpointer, CheckpointFallbackWarning, load_weights
 from evloc_jax.training.state import create_train_state
 

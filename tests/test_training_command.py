@@ -23,8 +23,8 @@ def test_missing_data_is_one_error_line(capsys, tmp_path):
 
 @pytest.mark.slow
 def test_train_on_simulated_sequences_then_resume(tmp_path, capsys):
-    from evloc_jax.data.synthetic.config import SimulationConfig
     from evloc_jax.data.synthetic import simulate_sequence
+    from evloc_jax.data.synthetic.config import SimulationConfig
 
     sim = SimulationConfig(width=96, height=64, duration=0.8, right_camera=False, grayscale=True)
     for i in (0, 1):

@@ -3,8 +3,8 @@ import json
 import jax
 import numpy as np
 import pytest
-from conftest import ListIterator, StandIn, synthetic_batches, tiny_config
 
+from conftest import ListIterator, StandIn, synthetic_batches, tiny_config
 from evloc_jax.training.checkpoint import Checkpointer
 from evloc_jax.training.loop import TrainingDiverged, train_and_evaluate
 from evloc_jax.training.state import create_train_state, seed_keys

@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import StandIn, tiny_config
 
+from conftest import StandIn, tiny_config
 from evloc_jax.geometry.camera import Intrinsics
 from evloc_jax.geometry.flow_target import target_flow
 from evloc_jax.geometry.se3 import invert_transform, params_to_transform, transform_to_params

@@ -7,7 +7,6 @@ the real EventDepthRAFT once evloc_jax.models exists.
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 

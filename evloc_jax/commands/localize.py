@@ -140,7 +140,8 @@ def run(args: argparse.Namespace) -> int:
 
     from evloc_jax.data import augment
     from evloc_jax.evaluation.report import write_json
-    from evloc_jax.geometry.camera import Intrinsics, crop as crop_intrinsics
+    from evloc_jax.geometry.camera import Intrinsics
+    from evloc_jax.geometry.camera import crop as crop_intrinsics
     from evloc_jax.pose.localize import localize
     from evloc_jax.weights import load_model, resolve_config
 

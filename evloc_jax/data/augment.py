@@ -20,7 +20,8 @@ import numpy as np
 
 def mirror(frame: np.ndarray, points: np.ndarray, intr: np.ndarray):
     """Horizontal mirror: (frame (H,W,C), points (N,3), intr (4,)) -> the same, mirrored."""
-    from evloc_jax.geometry.camera import Intrinsics, mirror as mirror_intrinsics
+    from evloc_jax.geometry.camera import Intrinsics
+    from evloc_jax.geometry.camera import mirror as mirror_intrinsics
 
     width = frame.shape[1]
     pts = np.asarray(points, np.float32) * np.array([-1.0, 1.0, 1.0], np.float32)

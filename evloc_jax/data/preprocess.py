@@ -11,6 +11,8 @@ representation is jax.vmap-ed over it.
 
 from __future__ import annotations
 
+import functools
+
 
 def plan(cfg, split: str = "all") -> list[tuple[str, str, range]]:
     """[(sequence, camera, pose indices)] to preprocess for ``split`` ("train", "val", "test" or
@@ -64,8 +66,8 @@ def preprocess(cfg, *, split: str = "all", map_dtype: str = "float32", chunk: in
     for seq_name, cam, indices in jobs:
         seq = open_sequence(cfg, seq_name)
         calib = seq.calib(cam)
-        fpath = lambda i: cache.item_path(cfg.cache_dir, seq_name, cam, f"frames_{rep}", i)  # noqa: E731
-        mpath = lambda i: cache.item_path(cfg.cache_dir, seq_name, cam, "local_map", i)  # noqa: E731
+        fpath = functools.partial(cache.item_path, cfg.cache_dir, seq_name, cam, f"frames_{rep}")
+        mpath = functools.partial(cache.item_path, cfg.cache_dir, seq_name, cam, "local_map")
         todo = []
         for i in indices:
             if fpath(i).exists() and mpath(i).exists():

@@ -22,10 +22,17 @@ import numpy as np
 
 from evloc_jax.data import augment, cache
 from evloc_jax.data.pipeline import sample_rng
+from evloc_jax.data.splits import (
+    SampleId,
+    draw_perturbations,
+    load_test_perturbations,
+    make_test_ids,
+    read_perturbation_file,
+    train_ids,
+    train_perturbation,
+    val_share_ids,
+)
 from evloc_jax.geometry.depth import MAX_DEPTH, OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows
-from evloc_jax.data.splits import (SampleId, draw_perturbations, load_test_perturbations,
-                                   make_test_ids, read_perturbation_file, train_ids,
-                                   train_perturbation, val_share_ids)
 
 SPLITS = ("train", "val", "test")
 
@@ -73,7 +80,8 @@ def assemble(frame: np.ndarray, points: np.ndarray, intr, S: np.ndarray, *, crop
     what the OAM target recomputation does, so both agree.
     Raises: EmptyViewError when the depth input is empty inside the crop.
     """
-    from evloc_jax.geometry.camera import Intrinsics, crop as crop_intrinsics
+    from evloc_jax.geometry.camera import Intrinsics
+    from evloc_jax.geometry.camera import crop as crop_intrinsics
     from evloc_jax.geometry.flow_target import target_flow
 
     frame = np.asarray(frame, np.float32)
@@ -116,7 +124,7 @@ def pad_points(points: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     return out[0], valid[0]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batched_representation(name: str, height: int, width: int):
     import jax
 

@@ -7,10 +7,12 @@
 
 The split (``split``: "test", or "val" for choices made on validation) is read in order through
 ``data.pipeline.Loader`` in batches of ``data.batch_size`` (the last one padded, so that the
-network compiles once). Each batch goes through the one pipeline, ``pose.localize.localize_batch``,
-with each sample's local map moved into its initial camera frame (``geometry.flow_target.
-initial_view``, X_init = S^-1 X_true, method.md §5: the depth input it gives is the sample's). A predictor is any ``inputs -> (B, H, W, 2)`` flow (``network_predictor``); its inputs also
-hold the loader's batch (a test's oracle reads the true perturbation there).
+network compiles once). Each batch goes through the one pipeline,
+``pose.localize.localize_batch``, with each sample's local map moved into its initial camera
+frame (``geometry.flow_target.initial_view``, X_init = S^-1 X_true, method.md §5: the depth
+input it gives is the sample's). A predictor is any ``inputs -> (B, H, W, 2)`` flow
+(``network_predictor``); its inputs also hold the loader's batch (a test's oracle reads the true
+perturbation there).
 
 Per sample: the errors of the initial pose (identity estimate) and of the estimate ("exact" or
 "reference", ``pose.errors``), the first pass's EPE and F1 against the target flow. A failed
@@ -26,8 +28,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -79,7 +81,7 @@ def memoised(predict: Callable[[dict], np.ndarray]) -> Callable[[dict], np.ndarr
     return cached
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _per_sample_metrics():
     import jax
 

@@ -54,8 +54,9 @@ def error_distributions(init_t_cm, init_r_deg, ref_t_cm, ref_r_deg, path, *,
         top = float(np.max(both)) if np.max(both) > 0 else 1.0
         bins = np.linspace(0.0, top * 1.02, 31)
         ax = axes[0, col]
-        ax.hist(init, bins=bins, alpha=0.55, color="tab:red", label=f"initial (median {np.median(init) if len(init) else float('nan'):.2f})")
-        ax.hist(ref, bins=bins, alpha=0.55, color="tab:blue", label=f"refined (median {np.median(ref) if len(ref) else float('nan'):.2f})")
+        for values, colour, name in ((init, "tab:red", "initial"), (ref, "tab:blue", "refined")):
+            median = np.median(values) if len(values) else float("nan")
+            ax.hist(values, bins=bins, alpha=0.55, color=colour, label=f"{name} (median {median:.2f})")
         ax.set_xlabel(label)
         ax.set_ylabel("samples")
         ax.legend()

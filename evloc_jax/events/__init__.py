@@ -13,7 +13,15 @@ from evloc_jax.events.stream import EventStream, check_events
 from evloc_jax.events.time_surface import time_surface
 from evloc_jax.events.tsts import tsts, tsts_relative
 from evloc_jax.events.voxel import voxel_grid
-from evloc_jax.events.windows import BUCKETS, PaddedEvents, bucket_size, pad_events, relative_times, stack_windows, window_bounds
+from evloc_jax.events.windows import (
+    BUCKETS,
+    PaddedEvents,
+    bucket_size,
+    pad_events,
+    relative_times,
+    stack_windows,
+    window_bounds,
+)
 
 __all__ = [
     "BUCKETS", "EventStream", "PaddedEvents", "REPRESENTATIONS", "Representation", "bucket_size",

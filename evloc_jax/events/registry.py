@@ -7,8 +7,9 @@ host path: one window of events (numpy, int64 us) -> the normalised (H, W, C) fl
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 

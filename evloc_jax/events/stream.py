@@ -106,7 +106,7 @@ class EventStream:
         return int(self.t.shape[0])
 
     @classmethod
-    def from_m3ed(cls, x, y, t, p, height: int, width: int) -> "EventStream":
+    def from_m3ed(cls, x, y, t, p, height: int, width: int) -> EventStream:
         """From M3ED arrays (``/prophesee/<cam>/{x,y,t,p}``): uint16 x/y, int64 t in us, p in {0,1}.
 
         ``height, width`` come from ``calib/resolution`` = [w, h] (note the order there).
@@ -117,7 +117,7 @@ class EventStream:
         return cls(x, y, t, p, height, width)
 
     @classmethod
-    def from_mvsec(cls, events, height: int, width: int) -> "EventStream":
+    def from_mvsec(cls, events, height: int, width: int) -> EventStream:
         """From MVSEC ``/davis/<cam>/events``: (N, 4) float64 columns x, y, t (seconds), p (-1/+1).
 
         Timestamps are rounded to the nearest microsecond; p = +1 -> 1, p = -1 -> 0.
@@ -141,14 +141,14 @@ class EventStream:
         t_us = np.round(ts * 1e6).astype(np.int64)
         return cls(ev[:, 0], ev[:, 1], t_us, (pol > 0).astype(np.int8), height, width)
 
-    def window(self, t_end: int, duration_us: int = 100_000) -> "EventStream":
+    def window(self, t_end: int, duration_us: int = 100_000) -> EventStream:
         """The events with t in (t_end - duration_us, t_end], as a new stream (array views, no copy)."""
         start, stop = window_bounds(self.t, t_end, duration_us)
         start, stop = int(start), int(stop)
         return EventStream._trusted(self, slice(start, stop))
 
     @staticmethod
-    def _trusted(parent: "EventStream", sl: slice) -> "EventStream":
+    def _trusted(parent: EventStream, sl: slice) -> EventStream:
         # a slice of a validated stream is valid: skip the O(N) checks
         obj = object.__new__(EventStream)
         for key in ("x", "y", "t", "p"):

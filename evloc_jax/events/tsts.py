@@ -22,7 +22,7 @@ keeps the carry to the state alone.
 
 from __future__ import annotations
 
-from functools import lru_cache, partial
+from functools import cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -57,7 +57,7 @@ def tsts_relative(
     return _batched_core(static)(x, y, t_rel, p, valid, window_start_abs)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _batched_core(static):
     kw = dict(zip(_STATIC, static))
 
@@ -164,9 +164,11 @@ def tsts(
     if timebase not in TIMEBASES:
         raise ValueError(f"tsts: timebase must be one of {TIMEBASES}, got {timebase!r}")
     if not (0 < int(height) < 2**15 and 0 < int(width) < 2**15):
-        raise ValueError(f"tsts: height and width must be in 1..32767 (packed 15-bit coordinates), got {height}x{width}")
+        raise ValueError("tsts: height and width must be in 1..32767 (packed 15-bit coordinates), "
+                         f"got {height}x{width}")
     if radius < 0 or denoise_radius < 0 or alpha <= 0:
-        raise ValueError(f"tsts: need radius >= 0, denoise_radius >= 0, alpha > 0 (got {radius}, {denoise_radius}, {alpha})")
+        raise ValueError("tsts: need radius >= 0, denoise_radius >= 0, alpha > 0 "
+                         f"(got {radius}, {denoise_radius}, {alpha})")
     x, y, p, valid, t_f, start_abs = prepare(x, y, t, p, valid, t_start, t_origin)
     return tsts_relative(
         x, y, t_f, p, valid, start_abs, height=int(height), width=int(width), radius=int(radius),

@@ -9,7 +9,8 @@ the absolute origin (a float), because JAX runs without 64-bit integers (see doc
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 

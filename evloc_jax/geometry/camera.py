@@ -23,7 +23,7 @@ class Intrinsics(NamedTuple):
     cy: object
 
     @classmethod
-    def from_array(cls, a) -> "Intrinsics":
+    def from_array(cls, a) -> Intrinsics:
         """``a (..., 4)`` = [fx, fy, cx, cy] -> Intrinsics with fields of shape ``(...)``."""
         a = jnp.asarray(a)
         if a.shape[-1:] != (4,):

@@ -16,8 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from evloc_jax.geometry.camera import Intrinsics, check_intrinsics
-from evloc_jax.geometry.depth import (OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, _check_size,
-                                      check_points, pixel_indices, visible_depth_map)
+from evloc_jax.geometry.depth import (
+    OCCLUSION_KERNEL,
+    OCCLUSION_THRESHOLD,
+    _check_size,
+    check_points,
+    pixel_indices,
+    visible_depth_map,
+)
 from evloc_jax.geometry.se3 import check_se3, invert_transform, transform_points
 
 

@@ -84,7 +84,7 @@ class RAFTConfig:
         return self.corr_levels * (2 * self.corr_radius + 1) ** 2
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "RAFTConfig":
+    def from_dict(cls, d: dict[str, Any]) -> RAFTConfig:
         """Build from a mapping (e.g. a TOML [model] table); unknown keys raise ValueError."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)

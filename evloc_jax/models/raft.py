@@ -8,7 +8,7 @@ the number of iterations.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -28,7 +28,7 @@ class RAFTOutput(NamedTuple):
 
     flow_up: jax.Array
     flow_low: jax.Array
-    aux: Optional[jax.Array]
+    aux: jax.Array | None
 
 
 def coords_grid(b: int, h: int, w: int) -> jax.Array:
@@ -89,7 +89,7 @@ class EventDepthRAFT(nn.Module):
                              f"{h} x {w}: set RAFTConfig.image_size to the input size")
 
     @nn.compact
-    def __call__(self, depth: jax.Array, events: jax.Array, *, iters: Optional[int] = None,
+    def __call__(self, depth: jax.Array, events: jax.Array, *, iters: int | None = None,
                  train: bool = False) -> RAFTOutput:
         cfg = self.config
         iters = cfg.iters if iters is None else int(iters)

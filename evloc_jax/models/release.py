@@ -22,8 +22,9 @@ import re
 import struct
 import tempfile
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -112,7 +113,7 @@ class RestrictedUnpickler(pickle.Unpickler):
             try:
                 raw = self._zf.read(member)
             except KeyError:
-                raise ValueError(f"{self._source}: storage {member} is missing (truncated file?)")
+                raise ValueError(f"{self._source}: storage {member} is missing (truncated file?)") from None
             dtype = stype.dtype.newbyteorder("<" if self._byteorder == "little" else ">")
             if len(raw) < int(numel) * dtype.itemsize:
                 raise ValueError(f"{self._source}: storage {member} has {len(raw)} bytes, "
@@ -143,10 +144,10 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
                 obj = RestrictedUnpickler(fh, zf, prefix, byteorder, str(path)).load()
     except zipfile.BadZipFile as e:
         raise ValueError(f"{path}: not a complete zip archive ({e}); the file is truncated or "
-                         f"corrupt, or a legacy (pre-1.6) torch file: re-save it with torch.save")
+                         f"corrupt, or a legacy (pre-1.6) torch file: re-save it with torch.save") from None
     except (EOFError, pickle.UnpicklingError, TypeError, KeyError, IndexError, AttributeError,
             struct.error) as e:
-        raise ValueError(f"{path}: corrupt data.pkl ({type(e).__name__}: {e})")
+        raise ValueError(f"{path}: corrupt data.pkl ({type(e).__name__}: {e})") from None
     return _unwrap(obj, path)
 
 

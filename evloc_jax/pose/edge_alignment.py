@@ -34,8 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from evloc_jax.geometry.camera import Intrinsics
-from evloc_jax.geometry.depth import (OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows,
-                                      visible_depth_map)
+from evloc_jax.geometry.depth import OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows, visible_depth_map
 from evloc_jax.geometry.se3 import se3_exp
 from evloc_jax.geometry.surface import surface_variation
 
@@ -204,7 +203,7 @@ def align_edges(S, points, valid, edge_index, edge_valid, event_mask, intr: Intr
     return S, used
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batched(options: EdgeAlignment, kernel: int, threshold: float):
     return jax.jit(jax.vmap(partial(align_edges, options=options, kernel=kernel,
                                     threshold=threshold)))

@@ -21,15 +21,15 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from evloc_jax.geometry.camera import Intrinsics
-from evloc_jax.geometry.depth import (MAX_DEPTH, OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows,
-                                      visible_depth_map)
+from evloc_jax.geometry.depth import MAX_DEPTH, OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows, visible_depth_map
 from evloc_jax.pose.edge_alignment import EdgeAlignment, refine_poses
 from evloc_jax.pose.pnp import PnPOptions, solve_pnp_batch, stack_results
 

@@ -39,7 +39,7 @@ class TrainState(flax.struct.PyTreeNode):
         return {"step": self.step, "params": self.params, "batch_stats": self.batch_stats,
                 "opt_state": self.opt_state, "rng": self.rng}
 
-    def from_dict(self, d: dict) -> "TrainState":
+    def from_dict(self, d: dict) -> TrainState:
         return self.replace(step=d["step"], params=d["params"], batch_stats=d["batch_stats"],
                             opt_state=d["opt_state"], rng=d["rng"])
 

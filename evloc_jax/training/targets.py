@@ -46,7 +46,8 @@ def oam_targets(aux, batch: dict, *, mode: str, kernel: int, threshold: float,
     S = batch["perturbation"]  # (B,4,4)
     S_new = S[None] @ se3.params_to_transform(aux)  # (iters,B,4,4) corrected S_gt @ T_au
     to_new = S_new @ se3.invert_transform(S)[None]  # X_true -> X_new
-    points_new = se3.transform_points(to_new, jnp.broadcast_to(batch["points"], S_new.shape[:2] + batch["points"].shape[1:]))
+    points = jnp.broadcast_to(batch["points"], S_new.shape[:2] + batch["points"].shape[1:])
+    points_new = se3.transform_points(to_new, points)
 
     # samples without a view (data: view_ok False) carry zero intrinsics and no valid point
     intrinsics = batch["intrinsics"]

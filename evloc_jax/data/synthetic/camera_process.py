@@ -21,8 +21,8 @@ import pickle
 import subprocess
 import sys
 import traceback
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 _PROTOCOL = pickle.HIGHEST_PROTOCOL
 

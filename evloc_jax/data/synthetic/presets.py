@@ -27,7 +27,7 @@ import dataclasses
 import numbers
 import types
 import typing
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 from evloc_jax.data.synthetic.config import SimulationConfig
 

@@ -5,13 +5,15 @@ in which some pixel's log intensity changes by more than ``step`` between two sa
 re-rendered at the midpoint time, recursively, until every tile's consecutive samples differ by
 at most ``step`` at every pixel (or the sub-interval reaches ``min_dt_us``). The re-renders of one
 bisection level are batched into jitted calls over tiles (each with its own pose), at most 64
-tiles per call padded to a multiple of 16 (``chunks``), so the ray caster compiles four times. Events are then generated per
-pixel from its own tile's (time, log intensity) samples with linear interpolation between them.
+tiles per call padded to a multiple of 16 (``chunks``), so the ray caster compiles four times.
+Events are then generated per pixel from its own tile's (time, log intensity) samples with
+linear interpolation between them.
 """
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 

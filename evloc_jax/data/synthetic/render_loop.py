@@ -8,7 +8,7 @@ world, the config and the Generator.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -113,7 +113,8 @@ def make_scene(seed: int, room_size: tuple[float, float, float] | None = None,
     # the room: walls get any texture, the floor checkers or blobs, the ceiling plain-ish stripes
     wall_faces = [_texture(rng, contrast=texture_contrast) for _ in range(4)]
     add(np.zeros(3), np.eye(3), room_half, True,
-        wall_faces + [_texture(rng, rng.choice([CHECKERS, BLOBS]), texture_contrast), _texture(rng, STRIPES, texture_contrast)])
+        wall_faces + [_texture(rng, rng.choice([CHECKERS, BLOBS]), texture_contrast),
+                      _texture(rng, STRIPES, texture_contrast)])
     floor_z = -room_half[2]
     for _ in range(n_objects):
         h = rng.uniform(0.15, 0.6, 3)

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import queue
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 from evloc_jax.data.synthetic import camera_process
 from evloc_jax.data.synthetic.config import SimulationConfig
 from evloc_jax.data.synthetic.render_loop import simulate_camera
 from evloc_jax.data.synthetic.world import World
-
 
 # Below this much work (sub-samples x seconds) a camera process's start-up (~3 s: importing JAX,
 # compiling its own ray caster) costs more than the GIL contention of threads saves.

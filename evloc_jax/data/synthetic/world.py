@@ -16,7 +16,14 @@ from evloc_jax.data.synthetic.config import SimulationConfig
 from evloc_jax.data.synthetic.lidar import sample_map
 from evloc_jax.data.synthetic.scene import Scene, make_scene
 from evloc_jax.data.synthetic.trajectory import (
-    Flight, _euler_zyx, check_flight, default_orbit_radius, lidar_to_camera, make_flight, right_to_left)
+    Flight,
+    _euler_zyx,
+    check_flight,
+    default_orbit_radius,
+    lidar_to_camera,
+    make_flight,
+    right_to_left,
+)
 
 
 class World(NamedTuple):
