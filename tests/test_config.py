@@ -26,7 +26,7 @@ def write(tmp_path, text, name="exp.toml"):
     return path
 
 
-def test_defaults_follow_the_spec():
+def test_defaults_follow_the_method():
     cfg = Config()
     assert cfg.data.crop == (600, 960) and cfg.data.window_us == 100_000
     assert cfg.data.max_rot_deg == 5.0 and cfg.data.max_trans == 0.5 and cfg.data.max_z == 0.1

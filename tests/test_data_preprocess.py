@@ -20,7 +20,6 @@ def _count_frame(w, h, wd):
 
 
 def test_preprocess_writes_resumes_and_matches(tmp_path):
-    pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
     root = tmp_path / "data"
     root.mkdir()
     write_tiny_m3ed(root)
@@ -68,7 +67,6 @@ def test_preprocess_writes_resumes_and_matches(tmp_path):
 
 
 def test_evloc_preprocess_command(tmp_path, capsys):
-    pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
     from evloc_jax.cli import main
 
     root = tmp_path / "data"

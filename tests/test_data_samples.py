@@ -205,7 +205,6 @@ def test_authors_csv_and_generated_file(shared_file, tmp_path):
 
 
 def test_source_on_a_tiny_m3ed_file(tmp_path):
-    pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
     from conftest import write_tiny_m3ed
 
     write_tiny_m3ed(tmp_path)
@@ -236,7 +235,6 @@ def test_source_on_a_tiny_m3ed_file(tmp_path):
 
 
 def test_source_through_the_loader_and_empty_windows(tmp_path):
-    pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
     from conftest import write_tiny_m3ed
     from evloc_jax.data.pipeline import Loader
 
@@ -265,7 +263,6 @@ def test_source_through_the_loader_and_empty_windows(tmp_path):
 
 
 def test_source_on_a_tiny_mvsec_file(tmp_path):
-    pytest.importorskip("evloc_jax.events.windows", reason="the events helper's package is not merged yet")
     from conftest import KALIBR, write_tiny_mvsec
 
     d = write_tiny_mvsec(tmp_path)

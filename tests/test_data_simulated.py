@@ -15,8 +15,7 @@ pytestmark = pytest.mark.slow  # the simulation takes ~10-25 s on the shared CPU
 
 @pytest.fixture(scope="module")
 def sim_root(tmp_path_factory):
-    sim = pytest.importorskip("evloc_jax.data.synthetic",
-                              reason="the simulator is not installed")
+    from evloc_jax.data import synthetic as sim
     from evloc_jax.data.synthetic.config import SimulationConfig
 
     root = tmp_path_factory.mktemp("sim")
@@ -56,7 +55,6 @@ def test_simulated_sequence_reads_as_m3ed(sim_root):
 
 
 def test_simulated_samples(sim_root):
-    pytest.importorskip("evloc_jax.events.windows", reason="the events package is not merged yet")
     from types import SimpleNamespace
 
     from evloc_jax.data.samples import SampleSource

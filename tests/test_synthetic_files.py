@@ -181,8 +181,8 @@ def test_interrupted_run_leaves_no_files(tmp_path, monkeypatch):
 
 
 def test_the_m3ed_reader_reads_a_simulated_sequence(seq):
-    """The data helper's M3ED reader takes the files unchanged: calib, windows, local maps, frames."""
-    m3ed = pytest.importorskip("evloc_jax.data.m3ed")
+    """The M3ED reader takes the files unchanged: calib, windows, local maps, frames."""
+    from evloc_jax.data import m3ed
     s = m3ed.M3EDSequence(seq.data.parent, "tiny")
     try:
         assert s.num_poses == 4

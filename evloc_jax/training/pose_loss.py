@@ -3,7 +3,7 @@
 The flow loss of method.md §9 weighs every pixel's end-point error alike, but PnP does not: an error
 that looks like a rigid motion (a uniform shift, or a shift that grows with inverse depth) moves
 the pose, and on a narrow view a shortfall of inverse-depth parallax reads as rotation
-(docs/results.md, "Eighth session"). This loss measures the pose error a flow error causes, to
+(docs/results.md). This loss measures the pose error a flow error causes, to
 first order: a small camera motion xi = (t, omega) moves the pixel of a point at depth Z by
 
     du = fx (tx / Z - x tz / Z - x y wx + (1 + x^2) wy - y wz)
