@@ -270,6 +270,7 @@ def test_recovers_perturbation_from_geometry_target_flow():
     whole filtered depth map, as at test time (zero-flow pixels unseen in the true view are then
     wrong matches that RANSAC must reject)."""
     import jax
+
     from evloc_jax.geometry.camera import Intrinsics
     from evloc_jax.geometry.flow_target import target_flow
     from evloc_jax.geometry.se3 import sample_perturbation as sample_S
