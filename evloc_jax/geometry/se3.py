@@ -195,6 +195,38 @@ def se3_exp(xi):
 
 
 @jax.jit
+def se3_log(T):
+    """Logarithm of a rigid transform ``T (..., 4, 4)`` -> twist ``(..., 6)`` = (omega rad, nu m),
+    the inverse of ``se3_exp`` for rotation angles below pi: omega from the rotation's angle and
+    axis (``atan2`` of the sine and cosine parts, so it stays accurate at small angles), nu =
+    V^-1 t. Series forms below 1e-4 rad, as in ``se3_exp``. At exactly pi the axis is not defined
+    by R - R^T and the result is not the inverse (a rotation of 180 degrees between two poses of
+    a trajectory is not a motion to predict from)."""
+    T = jnp.asarray(T)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    vee = jnp.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                     R[..., 1, 0] - R[..., 0, 1]], -1)  # 2 sin(theta) * axis
+    s = 0.5 * jnp.linalg.norm(vee, axis=-1)
+    c = 0.5 * (jnp.trace(R, axis1=-2, axis2=-1) - 1.0)
+    theta = jnp.arctan2(s, c)
+    small = theta < 1e-4
+    safe = jnp.where(small, 1.0, theta)
+    # theta / (2 sin theta), with its series near 0
+    k = jnp.where(small, 0.5 + theta ** 2 / 12.0, safe / (2.0 * jnp.where(small, 1.0, jnp.sin(safe))))
+    w = k[..., None] * vee
+    zero = jnp.zeros_like(w[..., 0])
+    K = jnp.stack([jnp.stack([zero, -w[..., 2], w[..., 1]], -1),
+                   jnp.stack([w[..., 2], zero, -w[..., 0]], -1),
+                   jnp.stack([-w[..., 1], w[..., 0], zero], -1)], -2)
+    # V^-1 = I - K / 2 + (1 / theta^2 - (1 + cos theta) / (2 theta sin theta)) K^2
+    d = jnp.where(small, 1.0 / 12.0 + theta ** 2 / 720.0,
+                  1.0 / safe ** 2 - (1.0 + jnp.cos(safe)) / (2.0 * safe * jnp.where(small, 1.0, jnp.sin(safe))))
+    eye = jnp.eye(3, dtype=T.dtype)
+    V_inv = eye - 0.5 * K + d[..., None, None] * (K @ K)
+    return jnp.concatenate([w, jnp.einsum("...ij,...j->...i", V_inv, t)], axis=-1)
+
+
+@jax.jit
 def params_to_transform(params):
     """``(..., 6)`` = (tx, ty, tz, rx, ry, rz) -> ``(..., 4, 4)``, ``S = Trans(t) @ R(euler)``."""
     params = jnp.asarray(params)
