@@ -227,11 +227,13 @@ def write_outputs(out_dir, records, summary, drawn, cfg, source) -> dict:
                              threshold=d.occlusion_threshold)[..., 0] * d.max_depth
         it, ir, rt, rr = item["errors"]
         path = out / "overlays" / f"overlay_{k:05d}.png"
-        plots.overlay(item["events"], depth[0], depth[1], depth[2], path,
+        plots.overlay(item["events"], path, points=item["map"], poses=poses, depths=depth,
+                      intrinsics=item["intrinsics"],
                       title=f"sample {k} ({sid.sequence}, pose {sid.index})",
                       labels=(f"initial pose: {it:.1f} cm, {ir:.2f} deg",
                               f"refined pose: {rt:.1f} cm, {rr:.2f} deg"
                               + ("" if item["success"] else " (not localised)"),
-                              "true pose"), max_depth=d.max_depth)
+                              "true pose"), variation=cfg.edge_align.variation,
+                      cell=cfg.edge_align.cell)
         files["overlays"].append(path)
     return files
