@@ -7,6 +7,7 @@
     [localize]    pose.localize.LocalizeOptions    the pipeline: iterations, PnP, passes, alignment
     [edge_align]  pose.edge_alignment.EdgeAlignment  the edge alignment's settings
     [eval]        evaluation.config.EvalConfig     the metric, where reports go
+    [track]       tracking.config.TrackConfig      following a flight: motion model, gate, search
 
 Each section is the option type of the module it configures, with its defaults written once
 there. Three [model] fields are derived, not set: ``event_channels`` (from
@@ -34,6 +35,7 @@ from evloc_jax.evaluation.config import EvalConfig
 from evloc_jax.models.config import RAFTConfig
 from evloc_jax.pose.edge_alignment import EdgeAlignment
 from evloc_jax.pose.localize import LocalizeOptions
+from evloc_jax.tracking.config import TrackConfig
 from evloc_jax.training.config import TrainConfig
 
 
@@ -46,6 +48,7 @@ class Config:
     localize: LocalizeOptions = field(default_factory=LocalizeOptions)
     edge_align: EdgeAlignment = field(default_factory=EdgeAlignment)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    track: TrackConfig = field(default_factory=TrackConfig)
 
     def __post_init__(self):
         # dataclasses.replace(cfg, data=...) must not leave the network out of step with the data
@@ -58,7 +61,8 @@ class Config:
 
 
 SECTIONS = {"data": DataConfig, "model": RAFTConfig, "train": TrainConfig,
-            "localize": LocalizeOptions, "edge_align": EdgeAlignment, "eval": EvalConfig}
+            "localize": LocalizeOptions, "edge_align": EdgeAlignment, "eval": EvalConfig,
+            "track": TrackConfig}
 # keys of earlier layouts, with where the setting lives now (a clear error for an old file)
 MOVED = {"eval.iters": "localize.iters", "eval.max_reproj_error": "localize.max_reproj_error",
          "eval.passes": "localize.passes", "eval.edge_align": "localize.edge_align",

@@ -24,6 +24,7 @@ LAYERS = (
     ("training",),
     ("pose",),  # the method's pose steps and the one localisation pipeline
     ("evaluation",),
+    ("tracking",),  # following a flight: the pipeline window after window, drawn with evaluation's plots
     ("config",),  # the experiment configuration: the sections of the rooms below
     ("weights",),  # checkpoints and release files -> (model, variables)
     ("commands",),
