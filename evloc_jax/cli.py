@@ -18,6 +18,7 @@ COMMANDS = {
     "train": "evloc_jax.commands.train",
     "evaluate": "evloc_jax.commands.evaluate",
     "localize": "evloc_jax.commands.localize",
+    "track": "evloc_jax.commands.track",
     "info": "evloc_jax.commands.info",
 }
 
