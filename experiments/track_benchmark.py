@@ -39,7 +39,7 @@ TEST = {"track_test_0": 5100, "track_test_1": 5101, "track_test_2": 5102, "track
 SECONDS = 10.0  # each simulated flight
 VALIDATION_SECONDS = 6.0  # the validation runs track the first 6 s of each validation flight
 FAST_SPEED = 1.0  # m/s: twice the small preset's 0.5 m/s
-FAST_SECONDS = 5.0
+FAST_SECONDS = 3.0
 PER_FRAME_STRIDE = 4  # per-frame localisation of every 4th window (the medians of ~50 windows)
 DROP_MS = 300
 DROP_LEAD_S = 2.0
@@ -164,6 +164,7 @@ def main() -> int:
                    help="track the validation flights only (the choices of the [track] section)")
     p.add_argument("--only", default="track,per_frame,dropped,fast",
                    help="parts of the test run: track, per_frame, dropped, fast")
+    p.add_argument("--flights", default=None, help="comma-separated flight names (default: all)")
     a = p.parse_args()
 
     from evloc_jax.data.m3ed import M3EDSequence
@@ -174,6 +175,11 @@ def main() -> int:
     data, out = Path(a.data), Path(a.out)
     parts = set(a.only.split(","))
     flights = VALIDATION if a.validation else TEST
+    if a.flights:
+        unknown = [f for f in a.flights.split(",") if f not in flights]
+        if unknown:
+            p.error(f"--flights: unknown {unknown}; known: {', '.join(flights)}")
+        flights = {f: flights[f] for f in a.flights.split(",")}
     simulate(data, flights)
     if not a.validation and "fast" in parts:
         simulate(data, flights, fast=True)

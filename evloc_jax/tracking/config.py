@@ -20,7 +20,7 @@ class TrackConfig:
     velocity_span_s: float = 0.5  # validation
     # share of an accepted correction that is applied (1: the estimate as it is; below 1 the
     # output is pulled towards the prediction, a constant-gain filter on SE(3))
-    gain: float = 0.5  # validation
+    gain: float = 1.0  # validation
     # the gate: an estimate is accepted when all hold
     min_inliers: int = 200  # PnP inliers
     max_residual_px: float = 6.0  # median reprojection error of the PnP matches at the estimate
@@ -34,10 +34,10 @@ class TrackConfig:
     # the wider search while searching: flow + PnP passes (method.md §10's extension) and RAFT
     # iterations (the [localize] section's are used while tracking)
     search_passes: int = 2
-    search_iters: int = 24
+    search_iters: int = 12
     # map points farther than this outside the image at the predicted pose are dropped before
     # localisation (the depth input is the same; it bounds the edge alignment's work)
-    view_margin_px: float = 32.0
+    view_margin_px: float = 8.0
     # the figures of the report: overlays drawn along the flight
     overlays: int = 4
 

@@ -286,8 +286,10 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
         for k, i in enumerate(indices):
             t0 = time.perf_counter()
             t_s = (ts[i] - ts[0]) / 1e6
+            # while lost the motion model is not trusted: the search starts where the track was
+            # lost (constant position), not where a stale velocity would carry it
             T_pred = T0 if k == 0 else motion.predict(times[segment:], poses[segment:], t_s,
-                                                      tc.velocity_span_s)
+                                                      0.0 if state == LOST else tc.velocity_span_s)
             frame, n_events = frames(int(ts[i]))
             points = in_view(local_map(T_pred), frames.intrinsics, h, w, tc.view_margin_px)
             T_gt = None if gt is None else gt[i]
