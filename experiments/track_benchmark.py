@@ -39,7 +39,7 @@ TEST = {"track_test_0": 5100, "track_test_1": 5101, "track_test_2": 5102, "track
 SECONDS = 10.0  # each simulated flight
 VALIDATION_SECONDS = 6.0  # the validation runs track the first 6 s of each validation flight
 FAST_SPEED = 1.0  # m/s: twice the small preset's 0.5 m/s
-FAST_SECONDS = 3.0
+FAST_SECONDS = 5.0
 PER_FRAME_STRIDE = 4  # per-frame localisation of every 4th window (the medians of ~50 windows)
 DROP_MS = 300
 DROP_LEAD_S = 2.0
@@ -116,6 +116,13 @@ def per_frame(predict, sequence, cfg, indices, params, batch: int = 4) -> dict:
     seconds = time.perf_counter() - t0
     return {"t_cm": t_err, "r_deg": r_err, "init_t_cm": init_t, "init_r_deg": init_r,
             "success": ok_all, "frames": len(indices), "seconds": seconds}
+
+
+def _print_per_frame(pf: dict) -> None:
+    print(f"  per frame: {pf['frames']} windows, median {_median(pf['t_cm']):.2f} cm / "
+          f"{_median(pf['r_deg']):.3f} deg (initial {_median(pf['init_t_cm']):.1f} cm / "
+          f"{_median(pf['init_r_deg']):.2f} deg), {pf['frames'] / pf['seconds']:.2f} frames/s",
+          flush=True)
 
 
 def _median(v) -> float:
@@ -202,9 +209,15 @@ def main() -> int:
         entry = {"seed": seed, "start_perturbation": params[0].tolist()}
         print(f"{name} (seed {seed}): start {np.round(params[0][:3], 3).tolist()} m, "
               f"{np.round(np.degrees(params[0][3:]), 2).tolist()} deg", flush=True)
-        if a.validation:
-            entry["track"] = run_track(predict, search, seq, cfg, params[0], out, name,
-                                       t_start_s=t0, t_end_s=t0 + VALIDATION_SECONDS)
+        if a.validation:  # the first VALIDATION_SECONDS of each validation flight
+            if "track" in parts:
+                entry["track"] = run_track(predict, search, seq, cfg, params[0], out, name,
+                                           t_start_s=t0, t_end_s=t0 + VALIDATION_SECONDS)
+            if "per_frame" in parts:
+                idx = np.flatnonzero((seq.ts - seq.ts[0]) / 1e6 <= t0 + VALIDATION_SECONDS + 1e-9)
+                idx = idx[MARGIN:][::PER_FRAME_STRIDE]
+                entry["per_frame"] = per_frame(predict, seq, cfg, idx, params[:len(idx)])
+                _print_per_frame(entry["per_frame"])
             results["flights"][name] = entry
             continue
         if "track" in parts:
@@ -212,11 +225,7 @@ def main() -> int:
         if "per_frame" in parts:
             idx = np.arange(MARGIN, n)[::PER_FRAME_STRIDE]
             entry["per_frame"] = per_frame(predict, seq, cfg, idx, params[:len(idx)])
-            pf = entry["per_frame"]
-            print(f"  per frame: {len(idx)} windows, median {_median(pf['t_cm']):.2f} cm / "
-                  f"{_median(pf['r_deg']):.3f} deg (initial {_median(pf['init_t_cm']):.1f} cm / "
-                  f"{_median(pf['init_r_deg']):.2f} deg), {len(idx) / pf['seconds']:.2f} frames/s",
-                  flush=True)
+            _print_per_frame(entry["per_frame"])
         if "dropped" in parts:
             mid = (seq.ts[0] + seq.ts[-1]) / 2
             gap = (int(mid - DROP_MS * 500), int(mid + DROP_MS * 500))
@@ -234,6 +243,7 @@ def main() -> int:
             idx = np.flatnonzero((fast.ts - fast.ts[0]) / 1e6 <= t0 + FAST_SECONDS)[MARGIN:]
             idx = idx[::PER_FRAME_STRIDE]
             entry["fast_per_frame"] = per_frame(predict, fast, cfg, idx, fp[:len(idx)])
+            _print_per_frame(entry["fast_per_frame"])
         results["flights"][name] = entry
     results["seconds"] = time.time() - start
     table = make_table(results, a.validation)

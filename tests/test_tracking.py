@@ -28,8 +28,10 @@ def test_constant_velocity_prediction_hand_worked():
     times = np.array([0.0, 0.05, 0.10, 0.15])
     poses = np.stack([screw(t) for t in times])
     # the screw is a constant body twist: predicted exactly, from any span
-    for span in (0.05, 0.1, 0.15, 1.0):
+    for span in (0.05, 0.1, 0.15):
         np.testing.assert_allclose(motion.predict(times, poses, 0.2, span), screw(0.2), atol=2e-6)
+    # a trajectory shorter than the span: no velocity yet, constant position
+    np.testing.assert_array_equal(motion.predict(times, poses, 0.2, 0.2), poses[-1])
     np.testing.assert_allclose(motion.velocity(times, poses, 0.1), [0, 0, 0.8, 0.6, 0, 0], atol=2e-5)
     # pure translation at 2 m/s along y: 0.1 m per 50 ms
     line = np.stack([make_T(np.eye(3), [1.0, 2.0 * t, 0.5]) for t in times])

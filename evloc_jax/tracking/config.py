@@ -16,11 +16,12 @@ from evloc_jax.options import check
 @dataclass(frozen=True)
 class TrackConfig:
     # motion model: constant velocity on SE(3), the body-frame twist between the output poses
-    # velocity_span_s apart (0: constant position), applied over the time to the next window
+    # velocity_span_s apart (0: constant position; constant position too until the trajectory
+    # since the last acquisition is that long), applied over the time to the next window
     velocity_span_s: float = 0.5  # validation
     # share of an accepted correction that is applied (1: the estimate as it is; below 1 the
     # output is pulled towards the prediction, a constant-gain filter on SE(3))
-    gain: float = 1.0  # validation
+    gain: float = 0.5  # validation
     # the gate: an estimate is accepted when all hold
     min_inliers: int = 200  # PnP inliers
     max_residual_px: float = 6.0  # median reprojection error of the PnP matches at the estimate

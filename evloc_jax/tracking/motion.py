@@ -2,14 +2,14 @@
 
 Poses are ``T_map_cam`` (4, 4) float64, camera -> map (docs/method.md §0). The velocity is the
 body-frame twist of the motion between two output poses of the trajectory, the latest one
-``T_k`` (time ``t_k``) and the one at least ``span_s`` before it ``T_j`` (or the oldest one when
-the trajectory is shorter):
+``T_k`` (time ``t_k``) and the latest one at least ``span_s`` before it ``T_j``:
 
     xi = log(T_j^-1 T_k) / (t_k - t_j)         (rad/s, m/s; geometry.se3.se3_log)
     T_pred(t) = T_k exp(xi (t - t_k))          (geometry.se3.se3_exp)
 
 so a flight along a screw (constant linear and angular velocity in the camera frame) is predicted
-exactly; ``span_s`` = 0, or a single pose, is constant position. A span of several windows
+exactly; ``span_s`` = 0, and a trajectory shorter than ``span_s``, is constant position (a
+velocity from the first two estimates would carry their noise into every later prediction). A span of several windows
 averages the noise of the estimates out of the velocity: the difference of two neighbouring
 estimates 50 ms apart carries their whole noise into the prediction.
 
@@ -52,13 +52,13 @@ def velocity(times_s, poses, span_s: float) -> np.ndarray:
     if len(times) != len(poses) or len(times) == 0:
         raise ValueError(f"velocity: need as many times as poses, at least one; got {len(times)} "
                          f"times and {len(poses)} poses")
-    if span_s <= 0 or len(times) == 1:
-        return np.zeros(6)
+    if np.any(np.diff(times) <= 0):
+        raise ValueError(f"velocity: the pose times must increase, got {times.tolist()[:8]} s")
+    if span_s <= 0 or len(times) == 1 or times[-1] - times[0] < span_s - 1e-9:
+        return np.zeros(6)  # no baseline of span_s yet: constant position
     older = np.flatnonzero(times <= times[-1] - span_s + 1e-9)  # window times are 50 ms apart: no float slack
     j = int(older[-1]) if len(older) else 0
     dt = times[-1] - times[j]
-    if not dt > 0:
-        raise ValueError(f"velocity: the pose times must increase, got {times[j]} and {times[-1]} s")
     # the relative motion in float64, its log in float32 (small, so precise to ~1e-7)
     return _log(relative(poses[j], poses[-1])) / dt
 
