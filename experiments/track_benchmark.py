@@ -159,7 +159,7 @@ def recovery_s(run: dict, gap_end_s: float, t_cm: float, r_deg: float) -> float 
     return None
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="data/tracking", help="folder of the simulated flights")
     p.add_argument("--out", default="runs/track_benchmark", help="results folder")
@@ -172,7 +172,11 @@ def main() -> int:
     p.add_argument("--only", default="track,per_frame,dropped,fast",
                    help="parts of the test run: track, per_frame, dropped, fast")
     p.add_argument("--flights", default=None, help="comma-separated flight names (default: all)")
-    a = p.parse_args()
+    a = p.parse_args(argv)
+    parts = set(a.only.split(","))
+    unknown_parts = parts - {"track", "per_frame", "dropped", "fast"}
+    if unknown_parts:
+        p.error(f"--only: unknown part(s) {sorted(unknown_parts)}; choose from track, per_frame, dropped, fast")
 
     from evloc_jax.data.m3ed import M3EDSequence
     from evloc_jax.pose.localize import network_predictor
@@ -180,7 +184,6 @@ def main() -> int:
 
     start = time.time()
     data, out = Path(a.data), Path(a.out)
-    parts = set(a.only.split(","))
     flights = VALIDATION if a.validation else TEST
     if a.flights:
         unknown = [f for f in a.flights.split(",") if f not in flights]

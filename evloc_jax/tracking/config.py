@@ -30,6 +30,7 @@ class TrackConfig:
     # while searching (the first window, and when lost) the prediction is far off: a wider gate
     search_jump_m: float = 1.0
     search_jump_deg: float = 10.0
+    search_max_residual_px: float = 6.0  # the residual limit while searching
     # after this many windows in a row without an accepted estimate the tracker is lost
     lost_after: int = 5  # validation
     # the wider search while searching: flow + PnP passes (method.md §10's extension) and RAFT
@@ -48,7 +49,7 @@ class TrackConfig:
         check(0 < self.gain <= 1, f"track.gain = {self.gain} must lie in (0, 1]")
         check(self.min_inliers >= 4, f"track.min_inliers = {self.min_inliers} must be >= 4 (PnP)")
         for name in ("max_residual_px", "max_jump_m", "max_jump_deg", "search_jump_m",
-                     "search_jump_deg"):
+                     "search_jump_deg", "search_max_residual_px"):
             check(getattr(self, name) > 0, f"track.{name} = {getattr(self, name)} must be > 0")
         check(self.search_jump_m >= self.max_jump_m and self.search_jump_deg >= self.max_jump_deg,
               f"track.search_jump_m/_deg ({self.search_jump_m}, {self.search_jump_deg}) must be at "

@@ -2,7 +2,8 @@
 
 An estimate is accepted when the window was localised (events, a map in view, PnP succeeded;
 ``pose.localize``), PnP kept at least ``min_inliers`` inliers, the median reprojection error of
-the window's flow matches at the estimate is at most ``max_residual_px``, and the correction from
+the window's flow matches at the estimate is at most ``max_residual_px`` (``search_max_residual_px``
+while searching), and the correction from
 the prediction (the camera's move and turn) is at most ``max_jump_m`` / ``max_jump_deg`` while
 tracking, ``search_jump_m`` / ``search_jump_deg`` while searching (the first window, or lost).
 A rejected window keeps the prediction. The thresholds are the ``[track]`` section.
@@ -31,8 +32,9 @@ def gate(cfg, *, status: str, inliers: int, residual_px: float, jump_m: float, j
         return Decision(False, status, f"not localised: {status.split(' (')[0]}")
     if inliers < cfg.min_inliers:
         return Decision(False, f"{inliers} inliers < {cfg.min_inliers}", "inliers")
-    if not residual_px <= cfg.max_residual_px:  # NaN fails too
-        return Decision(False, f"residual {residual_px:.2f} px > {cfg.max_residual_px:g}", "residual")
+    limit_px = cfg.search_max_residual_px if searching else cfg.max_residual_px
+    if not residual_px <= limit_px:  # NaN fails too
+        return Decision(False, f"residual {residual_px:.2f} px > {limit_px:g}", "residual")
     limit_m = cfg.search_jump_m if searching else cfg.max_jump_m
     limit_deg = cfg.search_jump_deg if searching else cfg.max_jump_deg
     if not jump_m <= limit_m:

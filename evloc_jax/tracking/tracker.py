@@ -245,7 +245,7 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
     """
     from tqdm import tqdm
 
-    from evloc_jax.pose.localize import LocalizeOptions, localize_batch
+    from evloc_jax.pose.localize import localize_batch
 
     d, tc = cfg.data, cfg.track
     indices = window_indices(sequence, d.window_us, t_start_s=t_start_s, t_end_s=t_end_s,
