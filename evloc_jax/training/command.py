@@ -65,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         state = train_and_evaluate(cfg, workdir, model=model, train_iter=train, val_iter=val,
                                    resume=args.resume, max_steps=args.max_steps,
-                                   progress=not args.no_progress)
+                                   progress=not args.no_progress,
+                                   log=lambda line: print(f"evloc train: {line}"))
     except TrainingDiverged as err:
         print(f"evloc train: {err}")
         return 1

@@ -12,6 +12,14 @@ Files under ``workdir``: ``config.json`` (the resolved config), ``metrics.jsonl`
 per line: ``{"step", "split": "train"|"val", ...}``), ``checkpoints/{latest,best}/<step>``.
 Checkpoints are written at the end of every epoch, at validations and at the end.
 
+Resume (docs/training.md): the workdir must hold a run (``config.json`` or checkpoints) whose
+configuration equals this one but for ``RESUMABLE_CHANGES`` (else one error naming the keys,
+before anything is written); it continues from the newest readable step of ``latest/`` and
+``best/`` (``Checkpointer.resume``: damaged steps are set aside and named), drops the lines of
+``metrics.jsonl`` after that step (they are computed again, identically) and ends with the same
+parameters as an uninterrupted run. A run folder with no complete checkpoint yet starts again
+from step 0.
+
 A non-finite loss stops the run with ``TrainingDiverged`` naming the step; the state is not
 updated by that step and the last good checkpoint stays the newest.
 """
@@ -20,15 +28,20 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import math
+import warnings
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from evloc_jax.config import save_config
+from evloc_jax.config import config_to_dict
+from evloc_jax.data import files
+from evloc_jax.errors import MissingInputError, UserError
 from evloc_jax.training import parallel
-from evloc_jax.training.checkpoint import Checkpointer, load_weights
+from evloc_jax.training.checkpoint import (RESUMABLE_CHANGES, CheckpointFallbackWarning,
+                                           Checkpointer, check_config, load_weights)
 from evloc_jax.training.optim import learning_rate_schedule
 from evloc_jax.training.state import create_train_state, seed_keys
 from evloc_jax.training.steps import eval_step_fn, select_batch, train_step_fn
@@ -44,9 +57,48 @@ class TrainingDiverged(RuntimeError):
                          f"step {last_checkpoint}")
 
 
+_logger = logging.getLogger(__name__)
+
+
 def _log(path: Path, record: dict) -> None:
-    with path.open("a") as f:
-        f.write(json.dumps(record) + "\n")
+    files.append_line(path, json.dumps(record))
+
+
+def _run_exists(workdir: Path, ckpt: Checkpointer | None = None) -> bool:
+    ckpt = ckpt or Checkpointer(workdir / "checkpoints")
+    return (workdir / "config.json").is_file() or ckpt.has_steps()
+
+
+def check_resumable(config, workdir) -> None:
+    """Raise before anything is written when ``workdir`` cannot be resumed with ``config``: a
+    missing folder or one with no run in it (MissingInputError), or a run whose ``config.json``
+    differs beyond ``RESUMABLE_CHANGES`` (ConfigMismatchError naming the keys)."""
+    workdir = Path(workdir)
+    if not workdir.is_dir():
+        raise MissingInputError(f"--resume: the run folder {workdir} does not exist; drop --resume "
+                                "to start a run there, or name the folder of the run to continue")
+    saved = workdir / "config.json"
+    if not saved.is_file() and not Checkpointer(workdir / "checkpoints").has_steps():
+        raise MissingInputError(f"--resume: {workdir} holds no training run (no config.json, no "
+                                "checkpoints/); drop --resume to start one there")
+    if saved.is_file():
+        try:
+            raw = json.loads(saved.read_text())
+        except ValueError as err:
+            warnings.warn(f"{saved} is damaged ({err}); the checkpoints' own configuration is "
+                          "compared instead", CheckpointFallbackWarning, stacklevel=3)
+            return
+        check_config(raw, config, f"the run {workdir} ({saved.name})", RESUMABLE_CHANGES)
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Keep the records of ``step`` and before (those after it are computed again)."""
+    if not path.exists():
+        return
+    records = files.read_jsonl(path)
+    kept = [r for r in records if int(r.get("step", 0)) <= step]
+    if len(kept) != len(records) or not path.read_bytes().endswith(b"\n"):
+        files.write_text(path, "".join(json.dumps(r) + "\n" for r in kept))
 
 
 def _to_host(metrics: dict) -> dict:
@@ -82,18 +134,32 @@ def evaluate(eval_step, state, val_iter, mesh) -> dict:
 
 def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, resume: bool = False,
                        steps_per_epoch: int | None = None, max_steps: int | None = None,
-                       progress: bool = True):
+                       progress: bool = True, log=None):
     """Train ``model`` per ``config``; returns the final TrainState.
 
     workdir: run folder (created). resume: continue from ``workdir``'s newest readable checkpoint
-    (a workdir that has checkpoints is refused without it). max_steps: stop (with a checkpoint)
-    after this global step, e.g. to split a run. ``train.init_from`` (when not resuming) loads
-    params and batch_stats from another run's checkpoints and starts the optimiser afresh.
+    (module docstring; a workdir that holds a run is refused without it). max_steps: stop (with
+    a checkpoint) after this global step, e.g. to split a run. ``train.init_from`` (when not
+    resuming) loads params and batch_stats from another run's checkpoints and starts the
+    optimiser afresh. log: called with one line saying where a resumed run continues (default:
+    the ``logging`` module, level INFO).
     """
     from tqdm import tqdm  # noqa: PLC0415
 
+    say = log or _logger.info
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    if resume:
+        check_resumable(config, workdir)
+    elif workdir.is_dir() and _run_exists(workdir):
+        ckpt = Checkpointer(workdir / "checkpoints")
+        held = f"checkpoints (step {ckpt.latest_step()})" if ckpt.latest_step() is not None \
+            else "a run"
+        raise UserError(f"{workdir} already holds {held}; resume it (--resume) or choose another "
+                        "workdir")
+    try:
+        workdir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise MissingInputError(f"cannot create the run folder {workdir}: {err.strerror}") from None
     if steps_per_epoch is None:
         steps_per_epoch = getattr(train_iter, "steps_per_epoch", None)
     if steps_per_epoch is None:
@@ -112,27 +178,32 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
                                train_rng=keys["train"])
     ckpt = Checkpointer(workdir / "checkpoints", keep=config.train.keep)
     best_epe = math.inf
-    if ckpt.latest_step() is not None and not resume:
-        raise ValueError(f"{workdir} already holds checkpoints (step {ckpt.latest_step()}); "
-                         "resume it (--resume) or choose another workdir")
-    restored = ckpt.restore(state, config=config) if resume else None
-    if restored is not None:
-        state, extra = restored
-        best_epe = extra.get("best_epe", math.inf) or math.inf
+    log_path = workdir / "metrics.jsonl"
+    point = ckpt.resume(state, config=config) if resume else None
+    if point is not None:
+        state, extra, best_epe = point.state, point.extra, point.best_epe
         if extra.get("data_state") is not None and hasattr(train_iter, "restore"):
             train_iter.restore(extra["data_state"])
         elif not hasattr(train_iter, "restore"):
             for _ in range(int(state.step)):
                 next(train_iter)
-    elif config.train.init_from:
-        params, batch_stats = load_weights(config.train.init_from, state.params, state.batch_stats)
-        state = state.replace(params=params, batch_stats=batch_stats)
-    save_config(config, workdir / "config.json")
+        say(f"resuming {workdir} from {point.path} (step {point.step})")
+    else:
+        if resume:
+            warnings.warn(f"{workdir}: no complete checkpoint to resume from; starting again from "
+                          "step 0", CheckpointFallbackWarning, stacklevel=2)
+            say(f"resuming {workdir} from step 0 (no complete checkpoint)")
+        if config.train.init_from:
+            params, batch_stats = load_weights(config.train.init_from, state.params,
+                                               state.batch_stats)
+            state = state.replace(params=params, batch_stats=batch_stats)
+    if resume:
+        _truncate_log(log_path, int(jax.device_get(state.step)))
+    files.write_json(workdir / "config.json", config_to_dict(config), indent=2, sort_keys=True)
 
     state = parallel.replicate(state, mesh)
     train_step, eval_step = _compiled_steps(model, config, mesh)
     lr_fn = learning_rate_schedule(config.train, steps_per_epoch)
-    log_path = workdir / "metrics.jsonl"
     data_state = (lambda: train_iter.state()) if hasattr(train_iter, "state") else (lambda: None)
     last_saved = ckpt.latest_step()
 
@@ -145,33 +216,38 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
     step = int(jax.device_get(state.step))
     bar = tqdm(total=stop, initial=step, disable=not progress, desc="train", unit="step")
     window = []
-    while step < stop:
-        batch = parallel.shard_batch(select_batch(next(train_iter)), mesh)
-        lr = float(lr_fn(step))
-        state, metrics = train_step(state, batch)
-        m = _to_host(metrics)
-        step += 1
-        if not m.pop("finite"):
-            _log(log_path, {"step": step, "split": "train", "lr": lr, **m})
-            bar.close()
-            raise TrainingDiverged(step, last_saved)
-        window.append(m)
-        if step % config.train.log_every == 0 or step == stop:
-            mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
-            _log(log_path, {"step": step, "split": "train", "lr": lr, **mean})
-            bar.set_postfix(loss=f"{mean['loss']:.3f}", epe=f"{mean['epe']:.2f}")
-            window = []
-        bar.update(1)
-        epoch_end = step % steps_per_epoch == 0
-        validate = val_iter is not None and epoch_end and \
-            (step // steps_per_epoch) % config.train.val_every == 0
-        if validate:
-            val = evaluate(eval_step, state, val_iter, mesh)
-            _log(log_path, {"step": step, "split": "val", **val})
-            if val["epe"] < best_epe:
-                best_epe = val["epe"]
-                ckpt.save_best(state, best_epe, config=config, data_state=data_state())
-        if epoch_end or step == stop:
-            save(step)
-    bar.close()
+    try:
+        while step < stop:
+            batch = parallel.shard_batch(select_batch(next(train_iter)), mesh)
+            lr = float(lr_fn(step))
+            state, metrics = train_step(state, batch)
+            m = _to_host(metrics)
+            step += 1
+            if not m.pop("finite"):
+                _log(log_path, {"step": step, "split": "train", "lr": lr, **m})
+                raise TrainingDiverged(step, last_saved)
+            window.append(m)
+            if step % config.train.log_every == 0 or step == stop:
+                mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+                _log(log_path, {"step": step, "split": "train", "lr": lr, **mean})
+                bar.set_postfix(loss=f"{mean['loss']:.3f}", epe=f"{mean['epe']:.2f}")
+                window = []
+            bar.update(1)
+            epoch_end = step % steps_per_epoch == 0
+            validate = val_iter is not None and epoch_end and \
+                (step // steps_per_epoch) % config.train.val_every == 0
+            if validate:
+                val = evaluate(eval_step, state, val_iter, mesh)
+                _log(log_path, {"step": step, "split": "val", **val})
+                if val["epe"] < best_epe:
+                    best_epe = val["epe"]
+                    # best first: a kill between the two saves leaves best/<step>, which resume
+                    # reads like a latest step (the latest one would otherwise know a best EPE
+                    # whose weights were never written)
+                    ckpt.save_best(state, best_epe, config=config, data_state=data_state(),
+                                   epoch=step // steps_per_epoch, best_epe=best_epe)
+            if epoch_end or step == stop:
+                save(step)
+    finally:
+        bar.close()
     return state
