@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import shutil
+import time
 import warnings
 from pathlib import Path
 from typing import NamedTuple
@@ -142,7 +143,8 @@ def _check_arrays(step_dir: Path, template) -> None:
     diffs += [f"{k}: checkpoint {_describe(saved[k])}, model {_describe(want[k])}"
               for k in sorted(set(want) & set(saved))
               if tuple(saved[k].shape) != tuple(want[k].shape) or saved[k].dtype != want[k].dtype]
-    if diffs:
+    if diffs:  # the parameters first: what the [model] settings shape
+        diffs.sort(key=lambda d: (not d.startswith("params."), d.startswith("opt_state.")))
         more = f" (and {len(diffs) - 4} more)" if len(diffs) > 4 else ""
         raise ArchitectureMismatchError(
             f"checkpoint {step_dir} does not fit this model: {'; '.join(diffs[:4])}{more}. Use the "
@@ -261,8 +263,18 @@ class Checkpointer:
         return final
 
     def _remove_partial(self, final: Path) -> None:
-        for p in final.parent.glob(final.name + TMP_SUFFIX + "*"):
-            shutil.rmtree(p, ignore_errors=True)
+        """Remove the temporary folder of a failed save. Writes of the other item may still be
+        finishing in orbax's threads (one item failed, the others go on): remove until it stays
+        gone for a moment."""
+        quiet = 0
+        for _ in range(60):
+            partial = list(final.parent.glob(final.name + TMP_SUFFIX + "*"))
+            for p in partial:
+                shutil.rmtree(p, ignore_errors=True)
+            quiet = 0 if partial else quiet + 1
+            if quiet >= 3:
+                break
+            time.sleep(0.05)
         if final.exists() and not (final / "commit_success.txt").exists() and not \
                 (final / "_CHECKPOINT_METADATA").exists():
             shutil.rmtree(final, ignore_errors=True)
