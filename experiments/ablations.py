@@ -93,7 +93,9 @@ def run_row(name: str, data: str, runs: Path, max_steps: int | None, cache: str 
     result = {"row": name, "label": label, "overrides": overrides, "steps": last["step"],
               "train_s": train_s, "eval_s": time.time() - t1, "train_epe_last": last["epe"],
               "summary": summary}
-    done.write_text(json.dumps(result, indent=1))
+    from evloc_jax.data import files
+
+    files.write_text(done, json.dumps(result, indent=1))
     return result
 
 
@@ -141,8 +143,9 @@ def main() -> int:
         print(table(results[-1:]).splitlines()[-1], flush=True)
     text = table(results)
     print(text)
-    runs.mkdir(parents=True, exist_ok=True)
-    (runs / "table.md").write_text(text + "\n")
+    from evloc_jax.data import files
+
+    files.write_text(runs / "table.md", text + "\n")
     return 0
 
 

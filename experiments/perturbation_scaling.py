@@ -74,6 +74,7 @@ def main() -> int:
 
     from evloc_jax.config import load_config
     from evloc_jax.data.samples import perturbation_path
+    from evloc_jax.data.splits import write_perturbations
     from evloc_jax.geometry import se3
     from evloc_jax.pose.evaluate import evaluate, model_predictor
     from evloc_jax.pose.weights import load_model
@@ -95,7 +96,7 @@ def main() -> int:
     for name, st, sr in ROWS:
         scaled = params * np.array([st] * 3 + [sr] * 3)
         csv = out / f"{cfg.data.test_sequence}_{cfg.data.test_camera}_{name.replace(' ', '_')}.csv"
-        se3.write_perturbations(csv, scaled)
+        write_perturbations(csv, scaled)
         fits = []
 
         def predict(batch, fits=fits):

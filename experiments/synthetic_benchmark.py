@@ -146,6 +146,7 @@ def main() -> int:
     from synthetic_data import simulate
 
     from evloc_jax.config import load_config
+    from evloc_jax.data import files
     from evloc_jax.pose import report
     from evloc_jax.pose.weights import load_model
 
@@ -175,7 +176,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     report.write_json(out / "summary.json", {"all": summary, "proof": ok, "weights": str(ckpt),
                                              **{s: r.summary for s, r in results.items()}})
-    (out / "table.txt").write_text(text + "\n")
+    files.write_text(out / "table.txt", text + "\n")
     return 0 if ok else 1
 
 

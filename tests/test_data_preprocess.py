@@ -57,7 +57,8 @@ def test_preprocess_writes_resumes_and_matches(tmp_path):
     from evloc_jax.data.samples import SampleSource
 
     recorded = json.loads((tmp_path / "cache" / cache.SETTINGS_FILE).read_text())
-    assert recorded == {"window_us": 100_000, "local_map_x": [-1.0, 10.0], "local_map_y": [-5.0, 5.0]}
+    assert recorded == {"window_us": 100_000, "local_map_x": [-1.0, 10.0], "local_map_y": [-5.0, 5.0],
+                        "map_dtype": "float32"}
     SampleSource(ts_cfg, "test")  # the same settings read the cache
     short = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=4,
                  representation="ts", window_us=50_000)

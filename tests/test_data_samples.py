@@ -187,7 +187,8 @@ def test_authors_csv_and_generated_file(shared_file, tmp_path):
     with pytest.raises(ValueError, match="has 420 rows, the test set has 421"):
         load_test_perturbations(path, 421, seed=0)
     # round trip through write and read
-    from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
+    from evloc_jax.data.splits import write_perturbations
+    from evloc_jax.geometry.se3 import read_perturbations
 
     write_perturbations(tmp_path / "copy.csv", params)
     np.testing.assert_array_equal(read_perturbations(tmp_path / "copy.csv"), params)

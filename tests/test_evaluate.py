@@ -183,7 +183,8 @@ def test_reference_metric_and_empty_views(tiny_set, tmp_path):
     not in the statistics, no crash."""
     import dataclasses
 
-    from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
+    from evloc_jax.data.splits import write_perturbations
+    from evloc_jax.geometry.se3 import read_perturbations
     from evloc_jax.pose.evaluate import evaluate
 
     cfg = tiny_set["cfg"]

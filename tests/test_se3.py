@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from evloc_jax.geometry import se3
+from evloc_jax.data.splits import write_perturbations
 
 
 def np_euler(rx, ry, rz):
@@ -124,7 +125,7 @@ def test_authors_csv_loads(shared_file):
 def test_csv_round_trip_and_errors(tmp_path, shared_file):
     params = se3.read_perturbations(shared_file("data/init_poses/m3ed_falcon_indoor_flight_3_5.00_0.50.csv"))
     out = tmp_path / "sub" / "p.csv"
-    se3.write_perturbations(out, params)
+    write_perturbations(out, params)
     np.testing.assert_array_equal(se3.read_perturbations(out), params)
     assert [p.name for p in out.parent.iterdir()] == ["p.csv"]  # no temporary left behind
     assert out.read_text().splitlines()[0] == "id,tx,ty,tz,rx,ry,rz"
@@ -145,4 +146,4 @@ def test_csv_round_trip_and_errors(tmp_path, shared_file):
     with pytest.raises(FileNotFoundError):
         se3.read_perturbations(tmp_path / "missing.csv")
     with pytest.raises(ValueError, match=r"\(N, 6\)"):
-        se3.write_perturbations(out, np.zeros((3, 5)))
+        write_perturbations(out, np.zeros((3, 5)))

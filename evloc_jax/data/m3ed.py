@@ -22,6 +22,8 @@ import numpy as np
 
 from evloc_jax.data import h5util, splits
 from evloc_jax.data.pcd import read_pcd
+from evloc_jax.errors import BadDataError
+from evloc_jax.events.checks import EventError, check_events, check_index_map, check_sorted
 
 CAMERAS = ("left", "right")
 
@@ -105,8 +107,14 @@ class M3EDSequence:
         self.ts = np.asarray(h5util.read(h5util.dataset(pose, "ts")), np.int64)
         self.Ln_T_L0 = np.asarray(h5util.read(h5util.dataset(pose, "Ln_T_L0")), np.float64)
         if self.Ln_T_L0.shape != (len(self.ts), 4, 4):
-            raise ValueError(f"{self.pose_path}: Ln_T_L0 has shape {self.Ln_T_L0.shape}, expected "
-                             f"({len(self.ts)}, 4, 4) to match ts")
+            raise BadDataError(f"{self.pose_path}: Ln_T_L0 has shape {self.Ln_T_L0.shape}, expected "
+                               f"({len(self.ts)}, 4, 4) to match ts")
+        bad = ~np.isfinite(self.Ln_T_L0).all(axis=(1, 2))
+        if bad.any():
+            raise BadDataError(f"HDF5 file {self.pose_path}: Ln_T_L0 is not finite at pose "
+                               f"{int(np.argmax(bad))} ({int(bad.sum())} poses); the pose file is "
+                               "damaged")
+        self._layout_ok: set[str] = set()
 
     # -- files ------------------------------------------------------------------------------
     def _data_file(self):
@@ -172,36 +180,76 @@ class M3EDSequence:
         t_end = int(self.ts[index])
         return self.events_between(t_end - self.window_us, t_end, camera)
 
-    def events_between(self, t_start: int, t_end: int, camera: str = "left") -> EventWindow:
-        """Events with ``t_start < t <= t_end`` (us) of ``camera``."""
-        if camera not in CAMERAS:
-            raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
+    def _event_datasets(self, camera: str):
+        """(x, y, t, p, ms_map_idx) datasets of ``camera``, their layout checked once: 1-D, one
+        length for x, y, t and p."""
         f = self._data_file()
         g = f"/prophesee/{camera}/"
-        ms = h5util.dataset(f, g + "ms_map_idx")
-        t_ds = h5util.dataset(f, g + "t")
+        ds = [h5util.dataset(f, g + k) for k in ("x", "y", "t", "p", "ms_map_idx")]
+        if camera not in self._layout_ok:
+            lengths = {k: d.shape for k, d in zip("xytp", ds[:4])}
+            if any(len(v) != 1 for v in lengths.values()) or len({v[0] for v in lengths.values()}) != 1:
+                detail = ", ".join(f"{g}{k} {v}" for k, v in lengths.items())
+                raise BadDataError(f"HDF5 file {self.data_path}: the event arrays differ in shape "
+                                   f"({detail}); each needs one entry per event")
+            if ds[4].ndim != 1:
+                raise BadDataError(f"HDF5 file {self.data_path}: {g}ms_map_idx has shape "
+                                   f"{ds[4].shape}, expected 1-D")
+            self._layout_ok.add(camera)
+        return ds
+
+    def events_between(self, t_start: int, t_end: int, camera: str = "left") -> EventWindow:
+        """Events with ``t_start < t <= t_end`` (us) of ``camera``, through the event gate: the
+        slice of ``ms_map_idx`` used must be an index map into the arrays, bracket the window
+        (the events just outside it lie outside in time), and the events read must be sorted,
+        inside the sensor and of polarity 0/1; else BadDataError naming the file and key."""
+        if camera not in CAMERAS:
+            raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
+        calib = self.calib(camera)
+        x_ds, y_ds, t_ds, p_ds, ms = self._event_datasets(camera)
+        g = f"/prophesee/{camera}/"
+        where = f"HDF5 file {self.data_path}"
         n = t_ds.shape[0]
         # ms_map_idx[k] = index of the first event with t >= k ms; widen by 1 ms on each side so
         # an off-by-one in a file's convention cannot cut the window, then search exactly.
         lo_ms = max(0, t_start // 1000 - 1)
         hi_ms = t_end // 1000 + 2
-        if lo_ms >= ms.shape[0]:
-            a = b = n
-        else:
-            idx = np.asarray(h5util.read(ms, np.s_[lo_ms:hi_ms + 1]), np.int64)
-            a = int(idx[0])
-            b = int(idx[-1]) if hi_ms < ms.shape[0] else n
-        a, b = min(max(a, 0), n), min(max(b, a), n)
-        t = np.asarray(h5util.read(t_ds, np.s_[a:b]), np.int64)
-        i0 = a + int(np.searchsorted(t, t_start, side="right"))
-        i1 = a + int(np.searchsorted(t, t_end, side="right"))
-        sl = np.s_[i0:i1]
-        return EventWindow(
-            x=np.asarray(h5util.read(h5util.dataset(f, g + "x"), sl), np.int32),
-            y=np.asarray(h5util.read(h5util.dataset(f, g + "y"), sl), np.int32),
-            t=t[i0 - a:i1 - a],
-            p=np.asarray(h5util.read(h5util.dataset(f, g + "p"), sl), np.int8),
-            t_start=int(t_start), t_end=int(t_end))
+        try:
+            if lo_ms >= ms.shape[0]:
+                a = b = n
+            else:
+                idx = check_index_map(h5util.read(ms, np.s_[lo_ms:hi_ms + 1]), n, name=where,
+                                      label=g + "ms_map_idx", index_offset=lo_ms)
+                a = int(idx[0])
+                b = int(idx[-1]) if hi_ms < ms.shape[0] else n
+            # one event more on each side: they show whether the map brackets the window
+            a0, b1 = max(a - 1, 0), min(b + 1, n)
+            t_all = np.asarray(h5util.read(t_ds, np.s_[a0:b1]))
+            check_sorted(t_all, name=where, label=g + "t", index_offset=a0)
+            if t_all.dtype.kind not in "iu":
+                raise EventError(f"{where}: {g}t must hold integer microseconds, got dtype "
+                                 f"{t_all.dtype}", "t")
+            t_all = t_all.astype(np.int64)
+            if (a > 0 and t_all[a - 1 - a0] > t_start) or (b < n and t_all[b - a0] <= t_end):
+                k = a - 1 if a > 0 and t_all[a - 1 - a0] > t_start else b
+                raise EventError(
+                    f"{where}: {g}ms_map_idx does not match {g}t around the window "
+                    f"({t_start}, {t_end}] us: event {k} at t = {t_all[k - a0]} lies inside it but "
+                    f"outside the indexed range [{a}, {b}); rebuild ms_map_idx from t", "t", k)
+            t = t_all[a - a0:b - a0]
+            i0 = a + int(np.searchsorted(t, t_start, side="right"))
+            i1 = a + int(np.searchsorted(t, t_end, side="right"))
+            sl = np.s_[i0:i1]
+            window = EventWindow(
+                x=np.asarray(h5util.read(x_ds, sl)), y=np.asarray(h5util.read(y_ds, sl)),
+                t=t[i0 - a:i1 - a], p=np.asarray(h5util.read(p_ds, sl)),
+                t_start=int(t_start), t_end=int(t_end))
+            check_events(window.x, window.y, window.t, window.p, calib.height, calib.width,
+                         name=where, labels={k: g + k for k in "xytp"}, index_offset=i0)
+        except EventError as err:
+            raise BadDataError(str(err)) from None
+        return window._replace(x=window.x.astype(np.int32), y=window.y.astype(np.int32),
+                               p=window.p.astype(np.int8))
 
     # -- map --------------------------------------------------------------------------------
     def global_map(self) -> np.ndarray:

@@ -19,6 +19,10 @@ import numpy as np
 
 from evloc_jax.data import h5util, splits
 from evloc_jax.data.m3ed import CameraCalib, EventWindow, local_map_cols
+from evloc_jax.errors import BadDataError
+from evloc_jax.events.checks import EventError, check_events, check_sorted
+
+EVENTS_KEY = "/davis/left/events"
 
 # method.md §13: indoor_flying, left DAVIS (equidistant model), 346 x 260
 DEFAULT_INTRINSICS = (226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847)
@@ -161,6 +165,16 @@ class MVSECSequence:
             raise ValueError(f"{self.data_path}: /davis/left/events has shape {ev.shape}, "
                              f"expected (N, 4) x, y, t, p")
         self._coarse = np.asarray(h5util.read(ev, np.s_[::self.coarse_step, 2]), np.float64)
+        try:  # the coarse index must be sorted and finite, or the window search is wrong
+            check_sorted(self._coarse, name=f"HDF5 file {self.data_path}",
+                         label=f"{EVENTS_KEY}[::{self.coarse_step}, 2] (t)",
+                         index_of=lambda i: int(i) * self.coarse_step)
+        except EventError as err:
+            raise BadDataError(str(err)) from None
+        for key, a in (("/davis/left/pose", self.T_world_cam), ("/davis/left/pose_ts", pose_ts_s)):
+            if not np.isfinite(a).all():
+                raise BadDataError(f"HDF5 file {self.gt_path}: {key} holds non-finite values; "
+                                   "the ground-truth file is damaged")
         self.t0_s = float(self._coarse[0]) if len(self._coarse) else 0.0
         self.ts = np.round((pose_ts_s - self.t0_s) * 1e6).astype(np.int64)
         self.pose_ts_s = pose_ts_s
@@ -204,11 +218,40 @@ class MVSECSequence:
         k1 = int(np.searchsorted(self._coarse, hi_s, side="right"))
         a, b = k0 * self.coarse_step, min(k1 * self.coarse_step + 1, ev.shape[0])
         block = np.asarray(h5util.read(ev, np.s_[a:b]), np.float64)
+        where = f"HDF5 file {self.data_path}"
+        try:  # the event gate, on the raw block: times sorted and finite, then the window
+            check_sorted(block[:, 2], name=where, label=f"{EVENTS_KEY}[:, 2] (t)", index_offset=a)
+        except EventError as err:
+            raise BadDataError(str(err)) from None
         t = np.round((block[:, 2] - self.t0_s) * 1e6).astype(np.int64)
         i0 = int(np.searchsorted(t, t_start, side="right"))
         i1 = int(np.searchsorted(t, t_end, side="right"))
         block, t = block[i0:i1], t[i0:i1]
         x, y = block[:, 0], block[:, 1]
+        labels = {"x": f"{EVENTS_KEY}[:, 0] (x)", "y": f"{EVENTS_KEY}[:, 1] (y)",
+                  "t": f"{EVENTS_KEY}[:, 2] (t)", "p": f"{EVENTS_KEY}[:, 3] (p)"}
+        pol = block[:, 3]
+        bad = (pol != 1) & (pol != -1)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise BadDataError(f"{where}: {int(bad.sum())} event(s) with {labels['p']} other than "
+                               f"-1 or +1 (first at index {a + i0 + k}: {pol[k]!r}); MVSEC events "
+                               "carry p in {-1, +1}")
+        try:
+            if self.undistort:  # undistorted below; only finiteness matters here
+                check_events(np.zeros(len(t), np.int32), np.zeros(len(t), np.int32), t,
+                             np.zeros(len(t), np.int8), 1, 1, name=where, labels=labels,
+                             index_offset=a + i0)
+                for key, col in (("x", x), ("y", y)):
+                    if not np.isfinite(col).all():
+                        k = int(np.argmax(~np.isfinite(col)))
+                        raise EventError(f"{where}: {labels[key]} is not finite at index "
+                                         f"{a + i0 + k}", key)
+            else:
+                check_events(x, y, t, (pol > 0).astype(np.int8), self.height, self.width,
+                             name=where, labels=labels, index_offset=a + i0)
+        except EventError as err:
+            raise BadDataError(str(err)) from None
         if self.undistort and len(block):
             uv = undistort_events(np.stack([x, y], 1), self.intrinsics, self.distortion_coeffs,
                                   self.distortion_model)

@@ -152,14 +152,13 @@ def write_pcd(path: str | os.PathLike, points: np.ndarray, *, intensity: np.ndar
             f"FIELDS {' '.join(names)}\nSIZE {' '.join(['4'] * k)}\nTYPE {' '.join(['F'] * k)}\n"
             f"COUNT {' '.join(['1'] * k)}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
             f"POINTS {n}\nDATA {data}\n")
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    if data not in ("binary", "ascii"):
+        raise ValueError(f"write_pcd: data must be 'binary' or 'ascii', got {data!r}")
+    from evloc_jax.data import files
+
+    with files.atomic_open(path, "wb") as f:
         f.write(head.encode("ascii"))
         if data == "binary":
             f.write(table.tobytes())
-        elif data == "ascii":
-            np.savetxt(f, table, fmt="%.9g")
         else:
-            raise ValueError(f"write_pcd: data must be 'binary' or 'ascii', got {data!r}")
-    os.replace(tmp, path)
+            np.savetxt(f, table, fmt="%.9g")

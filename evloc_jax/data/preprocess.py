@@ -4,7 +4,11 @@ For each (sequence, camera) of the train and test splits of ``[data]``, every po
 split (margins excluded) gets ``frames_<representation>/<index>.npy`` ((H, W, C) float32,
 normalised) and ``local_map/<index>.npy`` ((N, 3) camera-frame points, float32 or float16) under
 ``cache_dir/<sequence>/<camera>/`` (layout: evloc_jax/data/cache.py). Existing files are skipped,
-so an interrupted run resumes; files are written to a temporary name then renamed. Event frames
+so an interrupted run resumes; files are written to a temporary name then renamed (nothing
+half-written on any error, a full disk included). Every event window passes the event gate
+(unsorted times, pixels outside the sensor, a bad ``ms_map_idx``: one BadDataError naming the
+file and key, and no frame of that chunk is written); ``--chunk`` must be positive and
+``--map-dtype`` must match the dtype the cache already holds. Event frames
 go through the batched representation: a chunk of windows is padded to one bucket and the
 representation is jax.vmap-ed over it.
 """
@@ -21,8 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. --set data.cache_dir=cache")
     parser.add_argument("--split", choices=("train", "test", "all"), default="all")
-    parser.add_argument("--map-dtype", choices=("float32", "float16"), default="float32",
-                        help="dtype of cached local maps (float16 halves the disk, as the release)")
+    parser.add_argument("--map-dtype", choices=("float32", "float16"), default=None,
+                        help="dtype of cached local maps (float16 halves the disk, as the release); "
+                             "default: the dtype the cache holds, float32 for a new one")
     parser.add_argument("--chunk", type=int, default=8, help="event windows per batched call")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
@@ -45,9 +50,10 @@ def plan(cfg, split: str = "all") -> list[tuple[str, str, range]]:
     return jobs
 
 
-def preprocess(cfg, *, split: str = "all", map_dtype: str = "float32", chunk: int = 8,
+def preprocess(cfg, *, split: str = "all", map_dtype: str | None = None, chunk: int = 8,
                progress: bool = True) -> dict:
-    """Fill the cache; returns counts {"frames": written, "maps": written, "skipped": n,
+    """Fill the cache (``map_dtype``: None = the dtype the cache holds, float32 for a new one;
+    another dtype than the cache's is refused); returns counts {"frames": written, "maps": written, "skipped": n,
     "empty_windows": n, "seconds": wall time}."""
     import time
 
@@ -57,14 +63,26 @@ def preprocess(cfg, *, split: str = "all", map_dtype: str = "float32", chunk: in
     from evloc_jax.data import cache
     from evloc_jax.data.samples import event_frames, open_sequence
 
+    from evloc_jax.errors import UserError
+
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise UserError(f"--chunk {chunk}: the number of event windows per batched call must be "
+                        "a positive integer (default 8)")
+    if split not in ("train", "test", "all"):
+        raise UserError(f"--split {split!r}: choose train, test or all")
+    if map_dtype not in (None, "float32", "float16"):
+        raise UserError(f"--map-dtype {map_dtype!r}: choose float32 or float16")
     if not cfg.cache_dir:
-        raise ValueError("data.cache_dir is empty: set it in the config (or --set "
-                         "data.cache_dir=DIR) to say where the cache goes")
+        raise UserError("data.cache_dir is empty: set it in the config (or --set "
+                        "data.cache_dir=DIR) to say where the cache goes")
     if cfg.representation == "grayscale":
-        raise ValueError("representation 'grayscale' has nothing to preprocess (images are read "
-                         "directly); choose an event representation")
+        raise UserError("representation 'grayscale' has nothing to preprocess (images are read "
+                        "directly); choose an event representation")
     rep = cfg.representation
+    cache.check_settings(cfg)  # both checks before anything is written
+    cache.check_map_dtype(cfg.cache_dir, map_dtype)
     cache.check_settings(cfg, write=True)
+    map_dtype = cache.check_map_dtype(cfg.cache_dir, map_dtype, write=True)
     jobs = plan(cfg, split)
     total = sum(len(r) for *_, r in jobs)
     stats = {"frames": 0, "maps": 0, "skipped": 0, "empty_windows": 0}

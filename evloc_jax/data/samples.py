@@ -129,10 +129,20 @@ def event_frames(windows, representation: str, height: int, width: int, *,
 
     Every window is padded to the bucket of the largest one (times relative to its own window
     start ``t_start``), the batch is padded to ``chunk`` windows with empty ones (so one
-    compilation serves every chunk of a bucket), and the representation is jax.vmap-ed over it."""
+    compilation serves every chunk of a bucket), and the representation is jax.vmap-ed over it.
+    Each window passes the event gate on the host first (``events.checks.check_events``;
+    BadDataError): the jitted representation cannot check its inputs."""
+    from evloc_jax.errors import BadDataError
+    from evloc_jax.events.checks import EventError, check_events
     from evloc_jax.events.windows import bucket_size, pad_events
 
     windows = list(windows)
+    for k, w in enumerate(windows):
+        try:
+            check_events(w.x, w.y, w.t, w.p, height, width, name=f"event window {k} "
+                         f"({w.t_start}, {w.t_end}] us")
+        except EventError as err:
+            raise BadDataError(str(err)) from None
     b = len(windows)
     chunk = max(b, chunk or b)
     size = bucket_size(max(len(w.t) for w in windows))
@@ -251,14 +261,17 @@ class SampleSource:
                 img = cv2.resize(img, (calib.width, calib.height), interpolation=cv2.INTER_AREA)
             frame, empty = (img.astype(np.float32) / 255.0)[..., None], False
         elif frame_path is not None and frame_path.exists():
-            frame = cache.load(frame_path)
+            from evloc_jax.events.registry import get_representation
+
+            frame = cache.load_frame(frame_path, (calib.height, calib.width,
+                                                  get_representation(rep).channels))
             empty = not frame.any()
         else:
             window = seq.event_window(sid.index, sid.camera)
             n_events = len(window.t)
             frame, empty = event_frame(window, rep, calib.height, calib.width)
         if map_path is not None and map_path.exists():
-            points = cache.load(map_path).astype(np.float32)
+            points = cache.load_points(map_path).astype(np.float32)
         else:
             points = seq.local_map(sid.index, sid.camera)
         return frame, points, calib.intrinsics, n_events, empty

@@ -69,9 +69,29 @@ def load_test_perturbations(path: str | os.PathLike, n: int, *, seed: int, max_r
     sample = jax.vmap(lambda k: se3.sample_perturbation(k, np.deg2rad(max_rot_deg), max_trans,
                                                         max_z))
     params = np.asarray(se3.transform_to_params(sample(keys)), np.float64)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    se3.write_perturbations(path, params)
+    write_perturbations(path, params)
     return params
+
+
+def write_perturbations(path: str | os.PathLike, params) -> None:
+    """Write ``params (N, 6)`` [tx, ty, tz, rx, ry, rz] as a perturbation CSV (header
+    ``geometry.se3.CSV_HEADER``; read back by ``se3.read_perturbations``), atomically and
+    readable as the umask allows (``data.files``).
+
+    Values are written with 17 significant digits so that ``read_perturbations`` returns them
+    bit for bit. The file appears complete or not at all.
+    """
+    from evloc_jax.data import files
+    from evloc_jax.geometry.se3 import CSV_HEADER
+
+    params = np.asarray(params, dtype=np.float64)
+    if params.ndim != 2 or params.shape[1] != 6:
+        raise ValueError(f"write_perturbations: params must be (N, 6), got {params.shape}")
+    if not np.all(np.isfinite(params)):
+        raise ValueError("write_perturbations: params contain NaN or inf")
+    rows = [",".join(CSV_HEADER)] + [f"{i}," + ",".join(repr(float(v)) for v in row)
+                                     for i, row in enumerate(params)]
+    files.write_text(path, "\n".join(rows) + "\n", newline="")
 
 
 def train_perturbation(rng: np.random.Generator, max_rot_deg: float, max_trans: float,

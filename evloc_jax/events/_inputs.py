@@ -13,9 +13,11 @@ representation therefore works on times relative to the window start plus the ab
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evloc_jax.events.checks import EventError, check_events
 from evloc_jax.events.windows import relative_times
 
 
@@ -23,12 +25,35 @@ def _is_host_int64(t) -> bool:
     return isinstance(t, np.ndarray) and t.dtype.kind in "iu" and t.dtype.itemsize == 8
 
 
-def prepare(x, y, t, p, valid, t_start, t_origin):
+def is_concrete(*arrays) -> bool:
+    """True when no argument is a JAX tracer (values can be checked on the host)."""
+    return not any(isinstance(a, jax.core.Tracer) for a in arrays)
+
+
+def gate(x, y, t, p, valid, t_start, t_origin, *, height, width, name: str) -> None:
+    """The event gate (events/checks.py) on concrete inputs of a representation; skipped under
+    jit/vmap (tracers), where the caller checks on the host first (``event_frame``,
+    ``data.samples.event_frames``)."""
+    if not is_concrete(x, y, t, p, valid, t_start, t_origin):
+        return
+    for key, v in (("t_start", t_start), ("t_origin", t_origin)):
+        if v is not None and not np.isfinite(np.asarray(v, np.float64)).all():
+            raise EventError(f"{name}: {key} = {v!r} is not finite", key)
+    check_events(np.asarray(x), np.asarray(y), np.asarray(t), np.asarray(p), height, width,
+                 name=name, valid=None if valid is None else np.asarray(valid),
+                 integer_times=_is_host_int64(t))
+
+
+def prepare(x, y, t, p, valid, t_start, t_origin, *, height=None, width=None, name="events",
+            check=True):
     """Return (x, y, p int32, valid bool, t_rel float32 = t - t_start, window_start_abs float32).
 
     ``window_start_abs`` is the absolute time (us) of the window start; with t_rel it gives
     absolute times as ``window_start_abs + t_rel`` (only TSTS's release clip needs it).
+    With ``height``/``width`` and ``check``, concrete inputs pass the event gate first (``gate``).
     """
+    if check and height is not None and width is not None:
+        gate(x, y, t, p, valid, t_start, t_origin, height=int(height), width=int(width), name=name)
     lengths = {k: np.shape(a)[-1] for k, a in (("x", x), ("y", y), ("t", t), ("p", p))}
     if valid is not None:
         lengths["valid"] = np.shape(valid)[-1]

@@ -19,11 +19,12 @@ def _event_count(x, y, p, valid, *, height, width):
     return flat.reshape(height, width, 2)
 
 
-def event_count(x, y, t, p, *, height, width, valid=None, t_start=None, t_origin=0.0):
+def event_count(x, y, t, p, *, height, width, valid=None, t_start=None, t_origin=0.0, check=True):
     """Event count (H, W, 2) float32: events per pixel and polarity (channel 0 = positive).
 
     x, y: (N,) int column / row; t: (N,) us (unused; kept for the common signature); p: (N,) 0/1;
     valid: (N,) bool, padding events (False) are not counted.
     """
-    x, y, p, valid, _, _ = prepare(x, y, t, p, valid, t_start, t_origin)
+    x, y, p, valid, _, _ = prepare(x, y, t, p, valid, t_start, t_origin, height=height, width=width,
+                                   name="event_count", check=check)
     return _event_count(x, y, p, valid, height=int(height), width=int(width))

@@ -15,7 +15,7 @@ import numpy as np
 from evloc_jax.events.count import event_count
 from evloc_jax.events.normalize import normalize
 from evloc_jax.events.silc import silc
-from evloc_jax.events.stream import check_events
+from evloc_jax.events.checks import check_events
 from evloc_jax.events.time_surface import time_surface
 from evloc_jax.events.tsts import tsts
 from evloc_jax.events.voxel import voxel_grid
@@ -53,12 +53,12 @@ def event_frame(name, x, y, t, p, height, width, *, buckets=BUCKETS, check=True,
 
     x, y: (N,) int column / row; t: (N,) int64 absolute microseconds, sorted; p: (N,) 0/1.
     The window is padded to its bucket (one compilation per bucket size) and validated first
-    (ValueError on bad input, unless check=False). An empty window gives an all-zero frame.
+    (the event gate: EventError, a ValueError, unless check=False). An empty window gives an all-zero frame.
     """
     rep = get_representation(name, **params)
     if check:
         check_events(x, y, t, p, height, width, name=f"event_frame({name!r})")
     pw = pad_events(x, y, np.asarray(t, np.int64), p, buckets=buckets)
     frame = rep.fn(pw.x, pw.y, pw.t, pw.p, height=height, width=width, valid=pw.valid,
-                   t_origin=np.float32(pw.t_origin))
+                   t_origin=np.float32(pw.t_origin), check=False)  # checked above
     return np.asarray(normalize(frame))

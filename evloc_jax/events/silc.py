@@ -41,7 +41,7 @@ def _silc(x, y, p, valid, *, height, width, radius, unroll):
     return state[R : R + height, R : R + width, :]
 
 
-def silc(x, y, t, p, *, height, width, radius=6, valid=None, t_start=None, t_origin=0.0, unroll=1):
+def silc(x, y, t, p, *, height, width, radius=6, valid=None, t_start=None, t_origin=0.0, unroll=1, check=True):
     """SILC frame (H, W, 2) float32 with values in [0, (2R+1)^2]; channel 0 = positive polarity.
 
     x, y: (N,) int column / row; t: (N,) us, only their order matters (events must be sorted);
@@ -49,5 +49,6 @@ def silc(x, y, t, p, *, height, width, radius=6, valid=None, t_start=None, t_ori
     """
     if int(radius) < 0:
         raise ValueError(f"silc: radius must be >= 0, got {radius}")
-    x, y, p, valid, _, _ = prepare(x, y, t, p, valid, t_start, t_origin)
+    x, y, p, valid, _, _ = prepare(x, y, t, p, valid, t_start, t_origin, height=height, width=width,
+                                   name="silc", check=check)
     return _silc(x, y, p, valid, height=int(height), width=int(width), radius=int(radius), unroll=int(unroll))

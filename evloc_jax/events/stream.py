@@ -13,68 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from evloc_jax.events.checks import EventError, _count_msg, check_events
 from evloc_jax.events.windows import window_bounds
 
-
-def _count_msg(n: int, what: str) -> str:
-    """'1 event lies outside' / '3 events lie outside' (what is given in the plural form)."""
-    if n == 1:
-        what = what.replace("have ", "has ", 1).replace("lie ", "lies ", 1)
-    return f"{n} event{'s' if n != 1 else ''} {what}"
-
-
-def check_events(x, y, t, p, height: int, width: int, *, name: str = "events") -> None:
-    """Raise ValueError if the arrays do not form a valid event window of a height x width sensor.
-
-    Checks: 1-D arrays of equal length, integer-valued coordinates with 0 <= x < width and
-    0 <= y < height, polarity in {0, 1}, timestamps non-decreasing. The message says which check
-    failed, how many events fail it, the first offending index, and how to fix it.
-    """
-    if int(height) <= 0 or int(width) <= 0:
-        raise ValueError(f"{name}: sensor size must be positive, got height={height}, width={width}")
-    arrays = {"x": np.asarray(x), "y": np.asarray(y), "t": np.asarray(t), "p": np.asarray(p)}
-    for key, a in arrays.items():
-        if a.ndim != 1:
-            raise ValueError(f"{name}: {key} must be a 1-D array, got shape {a.shape}")
-    lengths = {k: a.shape[0] for k, a in arrays.items()}
-    if len(set(lengths.values())) != 1:
-        detail = ", ".join(f"{k} {n}" for k, n in lengths.items())
-        raise ValueError(f"{name}: mismatched lengths ({detail}); x, y, t and p need one entry per event")
-    xa, ya, ta, pa = arrays["x"], arrays["y"], arrays["t"], arrays["p"]
-    for key, a in (("x", xa), ("y", ya), ("t", ta)):
-        if a.dtype.kind == "f":
-            bad = ~np.isfinite(a) | (a != np.round(a))
-            if bad.any():
-                raise ValueError(
-                    f"{name}: {_count_msg(int(bad.sum()), f'have a non-integer {key}')} "
-                    f"(first at index {int(np.argmax(bad))}: {a[np.argmax(bad)]!r})"
-                )
-        elif a.dtype.kind not in "iu":
-            raise ValueError(f"{name}: {key} must be integer (or integer-valued float), got dtype {a.dtype}")
-    outside = (xa < 0) | (xa >= width) | (ya < 0) | (ya >= height)
-    if outside.any():
-        i = int(np.argmax(outside))
-        raise ValueError(
-            f"{name}: {_count_msg(int(outside.sum()), 'lie outside the sensor')} of width {width} x "
-            f"height {height} (need 0 <= x < {width}, 0 <= y < {height}; first at index {i}: "
-            f"x={xa[i]}, y={ya[i]}); check the resolution or drop/undistort-and-clip those events"
-        )
-    bad_p = (pa != 0) & (pa != 1)
-    if bad_p.any():
-        i = int(np.argmax(bad_p))
-        raise ValueError(
-            f"{name}: {_count_msg(int(bad_p.sum()), 'have a polarity other than 0 or 1')} "
-            f"(first at index {i}: p={pa[i]}); convert with EventStream.from_mvsec for p in {{-1, +1}}"
-        )
-    if ta.shape[0] > 1:
-        dec = np.diff(ta) < 0
-        if dec.any():
-            i = int(np.argmax(dec))
-            raise ValueError(
-                f"{name}: timestamps are not sorted: {int(dec.sum())} step(s) go back in time "
-                f"(first at index {i + 1}: {ta[i]} -> {ta[i + 1]}); sort the events by t "
-                f"(np.argsort(t, kind='stable'))"
-            )
+__all__ = ["EventError", "EventStream", "check_events"]
 
 
 @dataclass(frozen=True)
@@ -83,7 +25,7 @@ class EventStream:
 
     x, y: int pixel column / row (uint16 or int32 kept as given, converted to int32 here);
     t: int64 microseconds, non-decreasing; p: int8 polarity, 1 = positive, 0 = negative;
-    height, width: sensor size in pixels. Validated on construction (ValueError on bad input).
+    height, width: sensor size in pixels. Validated on construction (EventError, a ValueError, on bad input).
     """
 
     x: np.ndarray
@@ -113,7 +55,7 @@ class EventStream:
         """
         t = np.asarray(t)
         if t.dtype.kind not in "iu":
-            raise ValueError(f"EventStream.from_m3ed: t must be integer microseconds, got dtype {t.dtype}")
+            raise EventError(f"EventStream.from_m3ed: t must be integer microseconds, got dtype {t.dtype}")
         return cls(x, y, t, p, height, width)
 
     @classmethod
@@ -124,20 +66,20 @@ class EventStream:
         """
         ev = np.asarray(events)
         if ev.ndim != 2 or ev.shape[1] != 4:
-            raise ValueError(
+            raise EventError(
                 f"EventStream.from_mvsec: events must have shape (N, 4) = x, y, t [s], p [-1/+1], got {ev.shape}"
             )
         pol = ev[:, 3]
         bad = (pol != 1) & (pol != -1)
         if bad.any():
             i = int(np.argmax(bad))
-            raise ValueError(
+            raise EventError(
                 f"EventStream.from_mvsec: {_count_msg(int(bad.sum()), 'have a polarity other than -1 or +1')} "
                 f"(first at index {i}: p={pol[i]}); MVSEC events carry p in {{-1, +1}}"
             )
         ts = ev[:, 2]
         if not np.all(np.isfinite(ts)):
-            raise ValueError(f"EventStream.from_mvsec: {int((~np.isfinite(ts)).sum())} timestamps are not finite")
+            raise EventError(f"EventStream.from_mvsec: {int((~np.isfinite(ts)).sum())} timestamps are not finite")
         t_us = np.round(ts * 1e6).astype(np.int64)
         return cls(ev[:, 0], ev[:, 1], t_us, (pol > 0).astype(np.int8), height, width)
 

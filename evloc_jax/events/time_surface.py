@@ -22,7 +22,7 @@ def _time_surface(x, y, t_rel, p, valid, *, height, width):
     return flat.reshape(height, width, 2)
 
 
-def time_surface(x, y, t, p, *, height, width, t_start=None, valid=None, t_origin=0.0):
+def time_surface(x, y, t, p, *, height, width, t_start=None, valid=None, t_origin=0.0, check=True):
     """Time surface (H, W, 2) float32: per pixel and polarity, the latest event time minus the
     window start, in microseconds; 0 where no event fired. Channel 0 = positive polarity.
 
@@ -30,5 +30,6 @@ def time_surface(x, y, t, p, *, height, width, t_start=None, valid=None, t_origi
     ``t_origin`` (see ``tsts``); p: (N,) 0/1; t_start: window start (default: first valid event);
     valid: (N,) bool, padding events (False) change nothing.
     """
-    x, y, p, valid, t_f, _ = prepare(x, y, t, p, valid, t_start, t_origin)
+    x, y, p, valid, t_f, _ = prepare(x, y, t, p, valid, t_start, t_origin, height=height, width=width,
+                                     name="time_surface", check=check)
     return _time_surface(x, y, t_f, p, valid, height=int(height), width=int(width))

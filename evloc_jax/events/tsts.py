@@ -142,7 +142,7 @@ def _tsts_single(
 
 def tsts(
     x, y, t, p, *, height, width, radius=6, alpha=15.0, denoise_radius=1, beta=0.7, t_start=None,
-    clip="release", timebase=None, valid=None, t_origin=0.0, unroll=1,
+    clip="release", timebase=None, valid=None, t_origin=0.0, unroll=1, check=True,
 ):
     """TSTS frame (H, W, 2) float32, raw: microseconds since the window start, before normalisation.
 
@@ -155,7 +155,10 @@ def tsts(
     (clip at the window start: independent of the time origin). ``timebase``: "absolute" (float32
     arithmetic on absolute times, as the release: bit-equal to it) or "relative" (float32 times
     relative to the window start: finer rounding); default "absolute" for clip="release" and
-    "relative" for clip="window". R = radius, r = denoise_radius.
+    "relative" for clip="window". R = radius, r = denoise_radius. ``check``: concrete inputs
+    pass the event gate first (events/checks.py: pixels inside the sensor, finite values, sorted
+    times, polarity 0/1; EventError otherwise); under jit/vmap the caller checks on the host.
+    The other representations take the same ``check``.
     """
     if clip not in CLIPS:
         raise ValueError(f"tsts: clip must be one of {CLIPS}, got {clip!r}")
@@ -167,7 +170,8 @@ def tsts(
         raise ValueError(f"tsts: height and width must be in 1..32767 (packed 15-bit coordinates), got {height}x{width}")
     if radius < 0 or denoise_radius < 0 or alpha <= 0:
         raise ValueError(f"tsts: need radius >= 0, denoise_radius >= 0, alpha > 0 (got {radius}, {denoise_radius}, {alpha})")
-    x, y, p, valid, t_f, start_abs = prepare(x, y, t, p, valid, t_start, t_origin)
+    x, y, p, valid, t_f, start_abs = prepare(x, y, t, p, valid, t_start, t_origin, height=height, width=width,
+                                             name="tsts", check=check)
     return tsts_relative(
         x, y, t_f, p, valid, start_abs, height=int(height), width=int(width), radius=int(radius),
         alpha=float(alpha), denoise_radius=int(denoise_radius), beta=float(beta), clip=clip,

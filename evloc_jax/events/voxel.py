@@ -29,7 +29,7 @@ def _voxel_grid(x, y, t_rel, p, valid, *, height, width, bins):
     return flat.reshape(height, width, bins)
 
 
-def voxel_grid(x, y, t, p, *, height, width, bins=10, t_start=None, valid=None, t_origin=0.0):
+def voxel_grid(x, y, t, p, *, height, width, bins=10, t_start=None, valid=None, t_origin=0.0, check=True):
     """Voxel grid (H, W, bins) float32: each event adds +1 (p = 1) or -1 (p = 0) to its two
     nearest time bins, weighted max(0, 1 - |b - t_n|), with t_n = (bins - 1) (t - t_first) /
     (t_last - t_first) over the valid events (a zero span counts as 1 us).
@@ -39,5 +39,6 @@ def voxel_grid(x, y, t, p, *, height, width, bins=10, t_start=None, valid=None, 
     """
     if int(bins) < 1:
         raise ValueError(f"voxel_grid: bins must be >= 1, got {bins}")
-    x, y, p, valid, t_f, _ = prepare(x, y, t, p, valid, t_start, t_origin)
+    x, y, p, valid, t_f, _ = prepare(x, y, t, p, valid, t_start, t_origin, height=height, width=width,
+                                     name="voxel_grid", check=check)
     return _voxel_grid(x, y, t_f, p, valid, height=int(height), width=int(width), bins=int(bins))

@@ -11,8 +11,6 @@ Value checks (``check_se3``) run only on concrete arrays: inside ``jit``/``vmap`
 from __future__ import annotations
 
 import csv
-import os
-import tempfile
 from pathlib import Path
 
 import jax
@@ -252,29 +250,3 @@ def read_perturbations(path) -> np.ndarray:
     if not np.all(np.isfinite(params)):
         raise ValueError(f"{path}: contains NaN or inf values")
     return params
-
-
-def write_perturbations(path, params) -> None:
-    """Write ``params (N, 6)`` [tx, ty, tz, rx, ry, rz] as a perturbation CSV, atomically.
-
-    Values are written with 17 significant digits so that ``read_perturbations`` returns them
-    bit for bit. The file appears complete or not at all (temporary name, then rename).
-    """
-    params = np.asarray(params, dtype=np.float64)
-    if params.ndim != 2 or params.shape[1] != 6:
-        raise ValueError(f"write_perturbations: params must be (N, 6), got {params.shape}")
-    if not np.all(np.isfinite(params)):
-        raise ValueError("write_perturbations: params contain NaN or inf")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(",".join(CSV_HEADER) + "\n")
-            for i, row in enumerate(params):
-                f.write(f"{i}," + ",".join(repr(float(v)) for v in row) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -19,8 +19,8 @@ import collections
 import os
 import pickle
 import re
+import secrets
 import struct
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, Mapping
@@ -383,10 +383,11 @@ def write_state_dict(path: str | os.PathLike, sd: Mapping[str, np.ndarray],
         w.tensor(str(i), storage, tuple(int(s) for s in arr.shape), int(arr.size))
         blobs.append((str(i), arr.tobytes()))
     w.buf += b"u."  # SETITEMS, STOP
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
+    # a new file of a unique hidden name, made by open() so that it has the umask's mode (0644
+    # by default; mkstemp would give 0600), then renamed: atomic, and nothing left on an error
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
+        with open(tmp, "xb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED) as zf:
             def put(name, data):
                 info = zipfile.ZipInfo(f"{archive}/{name}", date_time=(1980, 1, 1, 0, 0, 0))
                 start = zf.fp.tell() + 30 + len(info.filename.encode())
