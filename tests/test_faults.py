@@ -371,3 +371,402 @@ def test_evaluation_refuses_a_checkpoint_lacking_modules(tmp_path):
     bigger = {**shapes.params, "offset_head": {"kernel": np.zeros((3, 2), np.float32)}}
     with pytest.raises(ArchitectureMismatchError, match="offset_head"):
         load_weights_info(run / "checkpoints", bigger, shapes.batch_stats, allow_fresh=False)
+
+
+# ------------------------------------------------------------------ events: the one gate
+import h5py  # noqa: E402
+
+from evloc_jax.data import cache, files  # noqa: E402
+from evloc_jax.data.m3ed import M3EDSequence  # noqa: E402
+from evloc_jax.data.preprocess import preprocess  # noqa: E402
+from evloc_jax.errors import BadDataError  # noqa: E402
+from evloc_jax.events import EventError  # noqa: E402
+from test_data_readers import write_tiny_m3ed, write_tiny_mvsec  # noqa: E402
+from test_data_samples import _cfg  # noqa: E402
+
+
+def rewrite(path, key, fn):
+    """Replace dataset ``key`` of HDF5 file ``path`` with ``fn(old values)``."""
+    with h5py.File(path, "r+") as f:
+        data = fn(f[key][()])
+        del f[key]
+        f[key] = data
+
+
+def swap_in_window(t, lo=260_000, hi=340_000):
+    """Two events of the window of pose 3 (250..350 ms) out of order."""
+    t = t.copy()
+    i = int(np.searchsorted(t, lo))
+    assert t[i + 1] <= hi
+    t[i], t[i + 1] = t[i + 1] + 1, t[i]
+    return t
+
+
+def set_in_window(value):
+    def fn(a, t=None):
+        a = a.astype(np.float64 if isinstance(value, float) else a.dtype).copy()
+        a[FIRST_IN_WINDOW] = value
+        return a
+    return fn
+
+
+FIRST_IN_WINDOW = 1400  # an event of pose 3's window in the tiny file (checked below)
+
+M3ED_CASES = {
+    "unsorted timestamps": ("t", swap_in_window, ["/prophesee/left/t", "not sorted", "1 step"]),
+    "x outside the sensor": ("x", set_in_window(64), ["/prophesee/left/x", "outside the sensor",
+                                                       "x=64"]),
+    "negative y": ("y", lambda a: set_in_window(-1)(a.astype(np.int32)),
+                   ["/prophesee/left/y", "outside the sensor", "y=-1"]),
+    "NaN x": ("x", set_in_window(float("nan")), ["/prophesee/left/x", "non-finite"]),
+    "polarity 2": ("p", set_in_window(2), ["/prophesee/left/p", "polarity"]),
+    "ms_map_idx past the arrays": ("ms_map_idx", lambda a: np.where(np.arange(len(a)) >= 300,
+                                                                    a + 10_000, a).astype(a.dtype),
+                                   ["/prophesee/left/ms_map_idx", "points outside the 5000 events"]),
+    "ms_map_idx not matching t": ("ms_map_idx", lambda a: np.where(np.arange(len(a)) >= 240,
+                                                                   a + 40, a).astype(a.dtype),
+                                  ["/prophesee/left/ms_map_idx does not match", "rebuild"]),
+    "ms_map_idx going back": ("ms_map_idx", lambda a: np.where(np.arange(len(a)) == 300, 0,
+                                                               a).astype(a.dtype),
+                              ["/prophesee/left/ms_map_idx goes back at [300]"]),
+    "x shorter than t": ("x", lambda a: a[:-5], ["differ in shape", "/prophesee/left/x (4995,)"]),
+}
+
+
+@pytest.fixture
+def tiny_m3ed(tmp_path):
+    root = tmp_path / "data"
+    root.mkdir()
+    d = write_tiny_m3ed(root)
+    assert 250_000 < d["t"][FIRST_IN_WINDOW] <= 350_000  # inside pose 3's window
+    return root, d
+
+
+@pytest.mark.parametrize("case", sorted(M3ED_CASES))
+def test_bad_m3ed_events_are_one_line_naming_file_and_key(tiny_m3ed, case):
+    root, _ = tiny_m3ed
+    key, fn, words = M3ED_CASES[case]
+    rewrite(root / "tiny_data.h5", f"prophesee/left/{key}", fn)
+    seq = M3EDSequence(root, "tiny")
+    with pytest.raises(BadDataError) as err:
+        seq.event_window(3, "left")  # what SampleSource reads
+    msg = str(err.value)
+    assert "\n" not in msg and str(root / "tiny_data.h5") in msg, msg
+    for word in words:
+        assert word in msg, msg
+    with pytest.raises(BadDataError):  # localize --h5 reads through events_between
+        seq.events_between(250_000, 350_000, "left")
+    seq.event_window(3, "right")  # the other camera's arrays are untouched: no error
+
+
+def test_unsorted_hdf5_gives_an_error_and_never_a_frame(tiny_m3ed, tmp_path):
+    """preprocess on the unsorted file: BadDataError, exit code 2 from the command; no frame of the
+    bad window is ever cached (before: a wrong frame, exit 0)."""
+    root, _ = tiny_m3ed
+    rewrite(root / "tiny_data.h5", "prophesee/left/t", swap_in_window)
+    cfg = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=2)
+    with pytest.raises(BadDataError, match=r"tiny_data\.h5: timestamps /prophesee/left/t are not sorted"):
+        preprocess(cfg, chunk=1, progress=False)
+    frames = cache.item_path(cfg.cache_dir, "tiny", "left", "frames_count", 3).parent
+    assert sorted(p.name for p in frames.iterdir()) == ["000002.npy"]  # the window before only
+    from evloc_jax.data.samples import SampleSource
+
+    with pytest.raises(BadDataError, match="not sorted"):
+        SampleSource(_cfg(root), "train").get(1, np.random.default_rng(0))  # pose 3, no cache
+
+
+def test_bad_pose_file_is_named(tiny_m3ed):
+    root, _ = tiny_m3ed
+    rewrite(root / "tiny_pose_gt.h5", "Ln_T_L0", lambda a: np.where(np.arange(len(a))[:, None, None] == 4,
+                                                                    np.nan, a))
+    with pytest.raises(BadDataError, match=r"tiny_pose_gt\.h5: Ln_T_L0 is not finite at pose 4"):
+        M3EDSequence(root, "tiny")
+
+
+MVSEC_CASES = {
+    "unsorted t": (lambda ev: ev[[*range(1000), 1001, 1000, *range(1002, len(ev))]],
+                   ["/davis/left/events[:, 2] (t)", "not sorted"]),
+    "NaN x": (lambda ev: _set(ev, 1000, 0, np.nan), ["/davis/left/events[:, 0] (x)", "non-finite"]),
+    "x outside": (lambda ev: _set(ev, 1000, 0, 346.0), ["outside the sensor", "x=346"]),
+    "fractional y": (lambda ev: _set(ev, 1000, 1, 3.5), ["/davis/left/events[:, 1] (y)",
+                                                          "non-integer"]),
+    "polarity 0": (lambda ev: _set(ev, 1000, 3, 0.0), ["/davis/left/events[:, 3] (p)",
+                                                        "other than -1 or +1"]),
+}
+
+
+def _set(ev, i, j, v):
+    ev = ev.copy()
+    ev[i, j] = v
+    return ev
+
+
+@pytest.mark.parametrize("case", sorted(MVSEC_CASES))
+def test_bad_mvsec_events_are_named(tmp_path, case):
+    from evloc_jax.data.mvsec import MVSECSequence
+
+    d = write_tiny_mvsec(tmp_path)
+    fn, words = MVSEC_CASES[case]
+    rewrite(tmp_path / "fly_data.hdf5", "davis/left/events", fn)
+    t_event = d["ev"][1000, 2]
+    k = int(np.argmin(np.abs(d["pose_ts"] - (t_event + 0.05))))
+    assert d["pose_ts"][k] - 0.1 < t_event <= d["pose_ts"][k]  # the bad event is in window k
+    seq = MVSECSequence(tmp_path / "fly_data.hdf5", tmp_path / "fly_gt.hdf5")
+    with pytest.raises(BadDataError) as err:
+        seq.event_window(k)
+    msg = str(err.value)
+    assert "\n" not in msg and "fly_data.hdf5" in msg
+    for word in words:
+        assert word in msg, msg
+
+
+REPRESENTATIONS = ["event_count", "time_surface", "tsts", "voxel_grid", "silc"]
+BAD_EVENTS = {
+    "x = -1": (lambda x, y, t, p: (_put(x, -1), y, t, p), "outside the sensor"),
+    "x = width": (lambda x, y, t, p: (_put(x, 24), y, t, p), "outside the sensor"),
+    "NaN x": (lambda x, y, t, p: (_put(x.astype(float), np.nan), y, t, p), "non-finite"),
+    "unsorted t": (lambda x, y, t, p: (x, y, t[::-1].copy(), p), "not sorted"),
+    "polarity 3": (lambda x, y, t, p: (x, y, t, _put(p, 3)), "polarity"),
+}
+
+
+def _put(a, v):
+    a = a.copy()
+    a[5] = v
+    return a
+
+
+def _events(n=40, h=16, w=24):
+    rng = np.random.default_rng(1)
+    return (rng.integers(0, w, n), rng.integers(0, h, n),
+            np.sort(rng.integers(0, 50_000, n)).astype(np.int64), rng.integers(0, 2, n))
+
+
+@pytest.mark.parametrize("name", REPRESENTATIONS)
+@pytest.mark.parametrize("case", sorted(BAD_EVENTS))
+def test_representations_refuse_bad_events(name, case):
+    """(before: x = -1 or NaN was written into another pixel, exit 0)."""
+    import evloc_jax.events as ev
+
+    fn = getattr(ev, name)
+    x, y, t, p = _events()
+    frame = np.asarray(fn(x, y, t, p, height=16, width=24))  # the good window works
+    assert frame.shape[:2] == (16, 24)
+    broken, words = BAD_EVENTS[case]
+    with pytest.raises(EventError, match=words) as err:
+        fn(*broken(x, y, t, p), height=16, width=24)
+    assert f"{name}:" in str(err.value) and "index 5" in str(err.value) or case == "unsorted t"
+    assert isinstance(err.value, ValueError)
+
+
+def test_padding_is_not_checked_and_the_device_form_is_checked_too():
+    import evloc_jax.events as ev
+
+    x, y, t, p = _events()
+    pw = ev.pad_events(x, y, t, p, 64)
+    ev.tsts(pw.x, pw.y, pw.t, pw.p, height=16, width=24, valid=pw.valid, t_origin=pw.t_origin)
+    bad_padding = pw._replace(x=np.where(pw.valid, pw.x, 999))  # padding is ignored
+    ev.event_count(bad_padding.x, pw.y, pw.t, pw.p, height=16, width=24, valid=pw.valid)
+    with pytest.raises(EventError, match="outside the sensor"):
+        ev.event_count(np.where(pw.valid, 999, pw.x), pw.y, pw.t, pw.p, height=16, width=24,
+                       valid=pw.valid)
+    with pytest.raises(EventError, match="t_origin"):
+        ev.time_surface(pw.x, pw.y, pw.t, pw.p, height=16, width=24, valid=pw.valid,
+                        t_origin=float("nan"))
+
+
+def test_pipeline_gate_runs_before_the_jitted_representation():
+    from evloc_jax.data.m3ed import EventWindow
+    from evloc_jax.data.samples import event_frames
+
+    x, y, t, p = _events()
+    good = EventWindow(x, y, t, p, 0, 50_000)
+    assert event_frames([good], "count", 16, 24).shape == (1, 16, 24, 2)
+    with pytest.raises(BadDataError, match="event window 1 .*outside the sensor"):
+        event_frames([good, good._replace(x=_put(x, -1))], "count", 16, 24)
+
+
+# ------------------------------------------------------------------ the cache and preprocess
+def test_bad_cache_items_are_named(tmp_path):
+    ok = np.zeros((16, 24, 2), np.float32)
+    cases = {
+        "wrong shape": (np.zeros((16, 20, 2), np.float32), r"holds a \(16, 20, 2\) frame"),
+        "NaN": (np.where(np.arange(2) == 0, np.nan, ok).astype(np.float32), "non-finite"),
+        "not normalised": (ok + 3, "outside a normalised frame"),
+        "integers": (ok.astype(np.int32), "not a normalised float frame"),
+    }
+    cache.load_frame(_saved(tmp_path / "ok.npy", ok), (16, 24, 2))
+    for name, (array, words) in cases.items():
+        path = _saved(tmp_path / f"{name}.npy", array)
+        with pytest.raises(BadDataError, match=words) as err:
+            cache.load_frame(path, (16, 24, 2))
+        assert str(path) in str(err.value) and "evloc preprocess" in str(err.value)
+    (tmp_path / "cut.npy").write_bytes(_saved(tmp_path / "x.npy", ok).read_bytes()[:100])
+    with pytest.raises(BadDataError, match="damaged"):
+        cache.load_frame(tmp_path / "cut.npy", (16, 24, 2))
+    with pytest.raises(BadDataError, match="non-finite points"):
+        cache.load_points(_saved(tmp_path / "m.npy", np.array([[0, 0, np.nan]], np.float32)))
+
+
+def _saved(path, array):
+    np.save(path, array)
+    return path
+
+
+def _listing(folder):
+    return sorted(str(p.relative_to(folder)) for p in Path(folder).rglob("*"))
+
+
+def test_preprocess_refuses_bad_arguments_before_writing(tiny_m3ed, tmp_path):
+    root, _ = tiny_m3ed
+    cfg = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=2)
+    for chunk in (-3, 0, 2.5):
+        with pytest.raises(UserError, match=rf"--chunk {chunk}: .*positive integer"):
+            preprocess(cfg, chunk=chunk, progress=False)
+    assert not (tmp_path / "cache").exists()  # (before: --chunk -3 did nothing, exit 0)
+    preprocess(cfg, chunk=4, map_dtype="float16", progress=False)
+    before = _listing(tmp_path / "cache")
+    with pytest.raises(ConfigMismatchError, match=r"--map-dtype float32: .* holds float16 local maps"):
+        preprocess(cfg, chunk=4, map_dtype="float32", progress=False)
+    assert _listing(tmp_path / "cache") == before
+    settings = tmp_path / "cache" / cache.SETTINGS_FILE
+    settings.write_text(json.dumps({k: v for k, v in json.loads(settings.read_text()).items()
+                                    if k != "map_dtype"}))  # a cache from before the record
+    with pytest.raises(ConfigMismatchError, match=r"holds float16 local maps \(.*local_map"):
+        preprocess(cfg, chunk=4, map_dtype="float32", progress=False)
+    assert preprocess(cfg, chunk=4, progress=False)["skipped"] == 6  # None: the cache's dtype
+
+
+# ------------------------------------------------------------------ output files
+@pytest.fixture
+def umask():
+    old = os.umask(0o022)
+    yield lambda m: os.umask(m)
+    os.umask(old)
+
+
+def _mode(path):
+    return Path(path).stat().st_mode & 0o777
+
+
+@pytest.mark.parametrize("mask,mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_every_writer_honours_the_umask(tmp_path, umask, mask, mode, tiny_m3ed):
+    from evloc_jax.data.pcd import write_pcd
+    from evloc_jax.data.splits import write_perturbations
+    from evloc_jax.models import release
+
+    umask(mask)
+    root, _ = tiny_m3ed
+    out = tmp_path / "out"
+    written = []
+    files.write_text(out / "a.txt", "x")
+    files.write_json(out / "a.json", {"a": 1})
+    files.write_bytes(out / "a.bin", b"x")
+    files.save_npy(out / "a.npy", np.zeros(3))
+    with files.atomic_path(out / "a.png", suffix=".png") as tmp:
+        tmp.write_bytes(b"png")
+    write_perturbations(out / "p.csv", np.zeros((2, 6)))
+    write_pcd(out / "m.pcd", np.zeros((4, 3)))
+    release.write_state_dict(out / "w.pth", {"a": np.zeros(2, np.float32)})
+    written += sorted(out.iterdir())
+    cfg = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=2)
+    preprocess(cfg, chunk=4, progress=False)
+    written += [p for p in (tmp_path / "cache").rglob("*") if p.is_file()]
+    from evloc_jax.data.samples import SampleSource
+
+    SampleSource(cfg, "test")  # generates the perturbation CSV
+    written += list((tmp_path / "cache").glob("*.csv"))
+    assert len(written) > 20
+    assert {str(p): oct(_mode(p)) for p in written} == {str(p): oct(mode) for p in written}
+    assert not [p for p in tmp_path.rglob(".*")]  # no temporary file left
+
+
+def test_training_outputs_honour_the_umask(tmp_path, umask):
+    umask(0o022)
+    train(tmp_path / "run", max_steps=N)
+    for name in ("config.json", "metrics.jsonl"):
+        assert _mode(tmp_path / "run" / name) == 0o644, name
+    ck = [p for p in (tmp_path / "run" / "checkpoints").rglob("*") if p.is_file()]
+    assert ck and all(_mode(p) == 0o644 for p in ck)
+
+
+@pytest.mark.parametrize("fault", [OSError(errno.ENOSPC, "No space left on device"),
+                                   KeyboardInterrupt()])
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, fault):
+    path = tmp_path / "item.npy"
+    cache.save_atomic(path, np.arange(3))
+    expected = WriteError if isinstance(fault, OSError) else KeyboardInterrupt
+    with pytest.raises(expected) as err:  # any writer given the temporary path ...
+        with files.atomic_path(path, suffix=".npy") as tmp:
+            np.save(tmp, np.arange(500))  # ... writes part of the file, then the fault
+            raise fault
+    if expected is WriteError:
+        assert str(err.value) == (f"writing {path} failed: No space left on device; nothing was "
+                                  "written (free some space and run it again)")
+    with pytest.raises(expected):  # the same through a file object
+        with files.atomic_open(path, "wb") as f:
+            f.write(b"partial")
+            raise fault
+    with pytest.raises(expected):  # a writer that appends to the name it was given
+        with files.atomic_path(path) as tmp:
+            np.save(tmp, np.arange(500))  # writes <tmp>.npy
+            raise fault
+    with pytest.raises(ValueError, match="pass suffix="):  # the same, no fault: refused
+        with files.atomic_path(path) as tmp:
+            np.save(tmp, np.arange(500))
+    np.testing.assert_array_equal(np.load(path), np.arange(3))
+    assert sorted(os.listdir(tmp_path)) == ["item.npy"]
+
+
+def test_disk_full_during_preprocess_then_resume_gives_the_full_cache(tiny_m3ed, tmp_path,
+                                                                     monkeypatch):
+    root, _ = tiny_m3ed
+    ref_cfg = _cfg(root, cache_dir=str(tmp_path / "ref"), train_cameras=("left",), margin=2)
+    preprocess(ref_cfg, chunk=4, progress=False)
+    cfg = _cfg(root, cache_dir=str(tmp_path / "cache"), train_cameras=("left",), margin=2)
+    real, calls = files.save_npy, {"n": 0}
+
+    def full(path, array):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            with files.atomic_open(path, "wb") as f:
+                f.write(b"\x93NUMPY")
+                raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, array)
+
+    monkeypatch.setattr(files, "save_npy", full)
+    with pytest.raises(WriteError, match="No space left on device") as err:
+        preprocess(cfg, chunk=4, progress=False)
+    assert "\n" not in str(err.value)
+    monkeypatch.undo()
+    assert not [p for p in (tmp_path / "cache").rglob(".*")]  # no temporary file
+    preprocess(cfg, chunk=4, progress=False)  # resumes
+    assert _listing(tmp_path / "cache") == _listing(tmp_path / "ref")
+    for p in (tmp_path / "ref").rglob("*.npy"):
+        np.testing.assert_array_equal(np.load(p), np.load(tmp_path / "cache" / p.relative_to(tmp_path / "ref")))
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 160 KiB tmpfs (needs root, as CI has): a real full disk."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=160k", "tmpfs", str(mount)],
+                         capture_output=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_a_really_full_disk_is_one_line_and_leaves_complete_files(tiny_m3ed, small_disk):
+    root, _ = tiny_m3ed
+    cfg = _cfg(root, cache_dir=str(small_disk / "cache"), margin=2)  # 12 frames of 24 KiB
+    with pytest.raises(WriteError, match="No space left on device") as err:
+        preprocess(cfg, chunk=4, progress=False)
+    assert "\n" not in str(err.value) and err.value.errno == errno.ENOSPC
+    assert not [p for p in small_disk.rglob(".*")]
+    items = list(small_disk.rglob("*.npy"))
+    assert items
+    for p in items:  # every file there is complete
+        cache.load(p)

@@ -25,6 +25,9 @@ need an fsync, which this module leaves out (it would slow the cache's thousands
 from __future__ import annotations
 
 import contextlib
+import errno
+import glob
+import io
 import json
 import os
 import re
@@ -58,12 +61,23 @@ def file_mode() -> int:
     return 0o666 & ~current_umask()
 
 
+def _no_space(folder: Path) -> bool:
+    """True when the file system of ``folder`` is (nearly) full: a writer that reports a short
+    write without an errno (numpy's tofile does) failed for that."""
+    try:
+        st = os.statvfs(folder)
+    except OSError:
+        return False
+    return st.f_bavail * st.f_frsize < (1 << 20)
+
+
 def _fail(path: Path, err: BaseException) -> WriteError:
-    reason = "No space left on device" if is_disk_full(err) else \
+    full = is_disk_full(err) or (getattr(err, "errno", None) is None and _no_space(path.parent))
+    reason = "No space left on device" if full else \
         (getattr(err, "strerror", None) or str(err) or type(err).__name__)
-    hint = "free some space and run it again" if is_disk_full(err) else "fix that and run it again"
+    hint = "free some space and run it again" if full else "fix that and run it again"
     return WriteError(f"writing {path} failed: {reason}; nothing was written ({hint})",
-                      getattr(err, "errno", None))
+                      errno.ENOSPC if full else getattr(err, "errno", None))
 
 
 @contextlib.contextmanager
@@ -79,20 +93,31 @@ def atomic_path(path: str | os.PathLike, *, suffix: str = ""):
     except OSError as err:
         raise _fail(path, err) from None
     tmp = Path(name)
+
+    def strays():  # files a writer made by appending to the name (np.save adds ".npy")
+        return list(tmp.parent.glob(glob.escape(tmp.name) + "?*"))
+
+    def remove():
+        for p in [tmp, *strays()]:
+            p.unlink(missing_ok=True)
+
     try:
         try:
             os.fchmod(fd, file_mode())
         finally:
             os.close(fd)
         yield tmp
+        if strays():
+            raise ValueError(f"atomic_path({path}): the writer wrote {strays()[0].name} instead of "
+                             f"the path it was given; pass suffix= with the ending it adds")
         os.replace(tmp, path)
     except OSError as err:
-        tmp.unlink(missing_ok=True)
+        remove()
         if isinstance(err, WriteError):
             raise
         raise _fail(path, err) from None
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        remove()
         raise
 
 
@@ -128,8 +153,9 @@ def save_npy(path: str | os.PathLike, array) -> None:
     """``np.save`` of ``array`` to ``path`` atomically (``path`` is used as given, no ``.npy``
     appended)."""
     array = np.asarray(array)
-    with atomic_open(path, "wb") as f:
-        np.save(f, array, allow_pickle=False)
+    buffer = io.BytesIO()  # whole in memory first: a short write is then an ordinary OSError
+    np.save(buffer, array, allow_pickle=False)
+    write_bytes(path, buffer.getbuffer())
 
 
 def append_line(path: str | os.PathLike, line: str) -> None:
