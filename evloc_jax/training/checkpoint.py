@@ -170,10 +170,11 @@ class Checkpointer:
     Opening it removes what an interrupted save or deletion left (temporary folders only).
     """
 
-    def __init__(self, directory: str | os.PathLike, keep: int = 3):
+    def __init__(self, directory: str | os.PathLike, keep: int = 3, *, clean: bool = True):
         self.directory = Path(directory)
         self.keep = max(1, int(keep))
-        self.remove_leftovers()
+        if clean:  # False: only look (a check that may refuse must change nothing)
+            self.remove_leftovers()
 
     # ---------------------------------------------------------------- layout
     def folder(self, which: str) -> Path:

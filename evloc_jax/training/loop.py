@@ -65,7 +65,7 @@ def _log(path: Path, record: dict) -> None:
 
 
 def _run_exists(workdir: Path, ckpt: Checkpointer | None = None) -> bool:
-    ckpt = ckpt or Checkpointer(workdir / "checkpoints")
+    ckpt = ckpt or Checkpointer(workdir / "checkpoints", clean=False)
     return (workdir / "config.json").is_file() or ckpt.has_steps()
 
 
@@ -78,7 +78,7 @@ def check_resumable(config, workdir) -> None:
         raise MissingInputError(f"--resume: the run folder {workdir} does not exist; drop --resume "
                                 "to start a run there, or name the folder of the run to continue")
     saved = workdir / "config.json"
-    if not saved.is_file() and not Checkpointer(workdir / "checkpoints").has_steps():
+    if not saved.is_file() and not Checkpointer(workdir / "checkpoints", clean=False).has_steps():
         raise MissingInputError(f"--resume: {workdir} holds no training run (no config.json, no "
                                 "checkpoints/); drop --resume to start one there")
     if saved.is_file():
@@ -151,7 +151,7 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
     if resume:
         check_resumable(config, workdir)
     elif workdir.is_dir() and _run_exists(workdir):
-        ckpt = Checkpointer(workdir / "checkpoints")
+        ckpt = Checkpointer(workdir / "checkpoints", clean=False)
         held = f"checkpoints (step {ckpt.latest_step()})" if ckpt.latest_step() is not None \
             else "a run"
         raise UserError(f"{workdir} already holds {held}; resume it (--resume) or choose another "
