@@ -173,9 +173,10 @@ def config_to_dict(cfg: Config) -> dict:
 
 def save_config(cfg: Config, path: str | os.PathLike) -> Path:
     """Write the resolved config as JSON (a temporary file, then renamed)."""
-    from evloc_jax.data.files import write_text
+    from evloc_jax.data.files import write_json
 
-    return write_text(path, json.dumps(config_to_dict(cfg), indent=2, sort_keys=True) + "\n")
+    write_json(path, config_to_dict(cfg), indent=2, sort_keys=True)
+    return Path(path)
 
 
 def read_saved_config(path: str | os.PathLike) -> Config:

@@ -133,8 +133,9 @@ def test_reference_metric_and_empty_views(tiny_set, tmp_path):
     not in the statistics, no crash."""
     import dataclasses
 
+    from evloc_jax.data.splits import write_perturbations
     from evloc_jax.evaluation import evaluate
-    from evloc_jax.geometry.se3 import read_perturbations, write_perturbations
+    from evloc_jax.geometry.se3 import read_perturbations
 
     cfg = tiny_set["cfg"]
     params = np.asarray(read_perturbations(tiny_set["data"]["test_perturbations"]))
