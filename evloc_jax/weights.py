@@ -15,6 +15,9 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
+
+from evloc_jax.errors import MissingInputError
 
 
 def checkpoint_root(path) -> Path:
@@ -66,8 +69,25 @@ def checkpoint_config(path):
     raise FileNotFoundError(f"checkpoint {root}: no readable step under best/ or latest/")
 
 
+class LoadedModel(NamedTuple):
+    """A network ready to run: ``model`` (EventDepthRAFT), ``variables`` ({"params",
+    "batch_stats"}) and ``source``, where the weights came from (the ``.pth`` file, or the
+    checkpoint step folder that was read, e.g. ``runs/x/checkpoints/best/5370``): what an
+    evaluation table and summary name."""
+
+    model: object
+    variables: dict
+    source: str
+
+
 def load_model(ckpt, cfg=None):
-    """``(model, variables)`` of a release ``.pth`` or an orbax checkpoint (module docstring).
+    """``(model, variables)`` of a release ``.pth`` or an orbax checkpoint; see ``load_model_info``."""
+    loaded = load_model_info(ckpt, cfg)
+    return loaded.model, loaded.variables
+
+
+def load_model_info(ckpt, cfg=None) -> LoadedModel:
+    """The network of a release ``.pth`` or an orbax checkpoint (module docstring).
 
     Args:
         ckpt: path of a ``.pth`` file or of a checkpoint folder.
@@ -75,28 +95,30 @@ def load_model(ckpt, cfg=None):
             checkpoint's own config); a ``.pth`` fixes the network's sizes itself, and ``cfg``'s
             [model] must agree with them (else ValueError naming the fields) and completes what
             shapes cannot say (lookup radius, OAM warp, remat). A checkpoint that does not fit the
-            configured network raises ValueError.
-    Returns:
-        model: ``EventDepthRAFT``; variables: ``{"params", "batch_stats"}`` (numpy / jax arrays).
+            configured network, or lacks a module of it, raises ValueError naming the arrays; a
+            damaged newest step is passed over with a warning that names the step used.
     """
     path = Path(ckpt)
     if not path.exists():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+        raise MissingInputError(f"checkpoint {path} does not exist: give a training run folder, "
+                                "its checkpoints/ folder or a .pth file")
     if path.is_file():
         from evloc_jax.models import release
 
         # the state_dict fixes every size but the lookup radius (and the OAM's input size)
         sd = release.read_state_dict(path)
         if cfg is None:
-            return release.state_dict_to_variables(sd, release.infer_config(sd), source=str(path))
-        inferred = release.infer_config(sd, image_size=tuple(cfg.data.crop),
-                                        corr_radius=int(cfg.model.corr_radius))
-        return release.state_dict_to_variables(sd, _agree(inferred, cfg.model, path),
-                                               source=str(path))
+            config = release.infer_config(sd)
+        else:
+            config = _agree(release.infer_config(sd, image_size=tuple(cfg.data.crop),
+                                                 corr_radius=int(cfg.model.corr_radius)),
+                            cfg.model, path)
+        model, variables = release.state_dict_to_variables(sd, config, source=str(path))
+        return LoadedModel(model, variables, str(path))
 
     from evloc_jax.models import EventDepthRAFT
     from evloc_jax.models.raft import variable_shapes
-    from evloc_jax.training.checkpoint import load_weights
+    from evloc_jax.training.checkpoint import load_weights_info
 
     root = checkpoint_root(path)
     if cfg is None:
@@ -104,11 +126,12 @@ def load_model(ckpt, cfg=None):
     model = EventDepthRAFT(cfg.model)
     # shapes only: nothing initialised, the checkpoint supplies the values
     abstract = variable_shapes(model)
-    params, batch_stats = load_weights(root, abstract["params"], abstract.get("batch_stats", {}))
-    variables = {"params": params}
-    if batch_stats:
-        variables["batch_stats"] = batch_stats
-    return model, variables
+    info = load_weights_info(root, abstract["params"], abstract.get("batch_stats", {}),
+                             allow_fresh=False)
+    variables = {"params": info.params}
+    if info.batch_stats:
+        variables["batch_stats"] = info.batch_stats
+    return LoadedModel(model, variables, str(info.path))
 
 
 # the network settings that a .pth's shapes fix

@@ -333,3 +333,41 @@ def data_config(root, **kw):
                 crop=(32, 48), representation="count")
     base.update(kw)
     return DataConfig(**base)
+
+
+# a tiny simulated sequence with cached random event frames, its config, and a random network:
+# shared by the evaluation and command-line tests
+TINY_W, TINY_H, TINY_NAME = 64, 48, "tiny_eval"
+
+
+@pytest.fixture(scope="session")
+def tiny_set(tmp_path_factory):
+    """A simulated sequence, cached random event frames, a config (TOML + object)."""
+    from evloc_jax.config import load_config
+    from evloc_jax.data import cache
+    from evloc_jax.data.samples import SampleSource, perturbation_path
+    from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
+
+    root = tmp_path_factory.mktemp("eval")
+    sim = SimulationConfig(width=TINY_W, height=TINY_H, duration=1.0, right_camera=False, grayscale=False)
+    simulate_sequence(root / "data", TINY_NAME, sim, seed=3)
+    rng = np.random.default_rng(0)
+    for i in range(11):
+        cache.save_atomic(cache.item_path(root / "cache", TINY_NAME, "left", "frames_tsts", i),
+                          rng.random((TINY_H, TINY_W, 2)).astype(np.float32))
+    data = {"root": str(root / "data"), "train_sequences": [TINY_NAME], "test_sequence": TINY_NAME,
+            "margin": 2, "crop": [TINY_H, TINY_W], "cache_dir": str(root / "cache"),
+            "test_perturbations": "", "batch_size": 1}
+    path = write_toml(root / "tiny.toml", {"data": data, "model": MODEL, "localize": {"iters": 2},
+                                           "eval": {"out_dir": str(root / "results")}})
+    cfg = load_config(path)
+    SampleSource(cfg.data, "test")  # generates the test perturbations (data.test_perturbations "")
+    return {"root": root, "toml": path, "cfg": cfg, "data": data,
+            "perturbations": str(perturbation_path(cfg.data))}
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tiny_set):
+    path = tiny_set["root"] / "run"
+    model, variables = random_checkpoint(tiny_set["cfg"], path)
+    return path, model, variables

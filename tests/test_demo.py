@@ -56,7 +56,7 @@ def check_outputs(out, text):
     assert len(rows) == 15 and {r["sequence"] for r in rows} == {"demo_heldout"}
     assert all(float(r["init_t_cm"]) > 0 for r in rows)
     assert (out / "data" / "demo_heldout_data.h5").is_file()
-    assert (out / "data" / "demo_heldout_seed9_perturbations.csv").is_file()
+    assert (out / "data" / "demo_heldout_left_init_poses_seed9_5.00_0.50.csv").is_file()
     import matplotlib.image as mpimg
 
     pngs = [out / "errors.png", *sorted((out / "overlays").glob("*.png"))]
@@ -74,8 +74,7 @@ def test_demo_end_to_end_with_a_tiny_network(tmp_path, capsys):
 
     data = out / "data"
     overrides = [f"data.root='{data}'", "data.test_sequence='demo_heldout'",
-                 f"data.test_perturbations='{data / 'demo_heldout_seed9_perturbations.csv'}'",
-                 "data.margin=3", "data.val_sequence=''", "data.val_share=0.0"]
+                 "data.test_perturbations=''", "data.perturbation_seed=9", "data.margin=3"]
     again = tmp_path / "again"
     assert main(["evaluate", "--config", str(tmp_path / "demo_tiny.toml"), "--ckpt",
                  str(tmp_path / "run"), "--out", str(again), "--overlays", "0", "--no-progress",

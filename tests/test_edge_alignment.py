@@ -333,7 +333,7 @@ def test_evaluate_with_edge_alignment_on_a_simulated_sequence(tmp_path):
     simulate_sequence(tmp_path / "data", "edges", sim, seed=7)
     data = {"root": str(tmp_path / "data"), "train_sequences": ["edges"], "test_sequence": "edges",
             "margin": 3, "crop": [H, W], "representation": "ts", "batch_size": 4,
-            "test_perturbations": str(tmp_path / "perturbations.csv")}
+            "test_perturbations": ""}
     cfg = load_config(write_toml(tmp_path / "c.toml", {"data": data, "localize": {"iters": 1}}))
     oracle = dense_oracle(cfg.data.max_depth)
     predict = lambda batch: 0.6 * oracle(batch)  # noqa: E731

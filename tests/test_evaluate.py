@@ -15,31 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import MODEL, angle_deg, dense_oracle, perturbation_matrices, random_checkpoint, write_toml
+from conftest import angle_deg, dense_oracle, perturbation_matrices
 
 W, H, NAME = 64, 48, "tiny_eval"
-
-
-@pytest.fixture(scope="module")
-def tiny_set(tmp_path_factory):
-    """A simulated sequence, cached random event frames, a config (TOML + object)."""
-    from evloc_jax.config import load_config
-    from evloc_jax.data import cache
-    from evloc_jax.data.synthetic import SimulationConfig, simulate_sequence
-
-    root = tmp_path_factory.mktemp("eval")
-    sim = SimulationConfig(width=W, height=H, duration=1.0, right_camera=False, grayscale=False)
-    simulate_sequence(root / "data", NAME, sim, seed=3)
-    rng = np.random.default_rng(0)
-    for i in range(11):
-        cache.save_atomic(cache.item_path(root / "cache", NAME, "left", "frames_tsts", i),
-                          rng.random((H, W, 2)).astype(np.float32))
-    data = {"root": str(root / "data"), "train_sequences": [NAME], "test_sequence": NAME,
-            "margin": 2, "crop": [H, W], "cache_dir": str(root / "cache"),
-            "test_perturbations": str(root / "perturbations.csv"), "batch_size": 1}
-    path = write_toml(root / "tiny.toml", {"data": data, "model": MODEL, "localize": {"iters": 2},
-                                           "eval": {"out_dir": str(root / "results")}})
-    return {"root": root, "toml": path, "cfg": load_config(path), "data": data}
 
 
 def test_oracle_flow_gives_near_zero_errors_and_writes_outputs(tiny_set, tmp_path):
@@ -50,7 +28,7 @@ def test_oracle_flow_gives_near_zero_errors_and_writes_outputs(tiny_set, tmp_pat
     rec, s = res.records, res.summary
     assert len(rec["id"]) == 7 and s["evaluated"] == 7 and s["empty_views"] == 0
     # initial errors: the perturbation itself, |t| of S^-1 = |t| and the angle of R (numpy)
-    S = perturbation_matrices(tiny_set["data"]["test_perturbations"])
+    S = perturbation_matrices(tiny_set["perturbations"])
     np.testing.assert_allclose(rec["init_t_cm"], np.linalg.norm(S[:, :3, 3], axis=1) * 100, rtol=1e-4)
     np.testing.assert_allclose(rec["init_r_deg"], angle_deg(S[:, :3, :3]), atol=2e-3)
     assert s["initial"]["t_mean_cm"] > 20 and s["initial"]["r_mean_deg"] > 2
@@ -138,7 +116,7 @@ def test_reference_metric_and_empty_views(tiny_set, tmp_path):
     from evloc_jax.geometry.se3 import read_perturbations
 
     cfg = tiny_set["cfg"]
-    params = np.asarray(read_perturbations(tiny_set["data"]["test_perturbations"]))
+    params = np.asarray(read_perturbations(tiny_set["perturbations"]))
     params[1, 4] = np.pi  # ry = 180 deg: the initial camera looks away from the room's map
     csv_path = tmp_path / "turned.csv"
     write_perturbations(csv_path, params)
@@ -183,13 +161,6 @@ def test_the_pipeline_projects_the_samples_depth_input_and_the_true_view(tiny_se
         true_view = depth_inputs([points], np.eye(4)[None], intr[:1], H, W)[0]
         assert np.isclose(views[1], true_view, atol=1e-4).mean() > 0.99
         assert not np.isclose(views[0], views[1], atol=1e-4).mean() > 0.9  # the poses do differ
-
-
-@pytest.fixture(scope="module")
-def tiny_ckpt(tiny_set):
-    path = tiny_set["root"] / "run"
-    model, variables = random_checkpoint(tiny_set["cfg"], path)
-    return path, model, variables
 
 
 def test_load_model_orbax_and_pth(tiny_set, tiny_ckpt, tmp_path):
@@ -317,7 +288,7 @@ def test_localize_command(tiny_set, tiny_ckpt, tmp_path, capsys):
                  "--ckpt", str(path)]) == 2
     assert "--intrinsics" in capsys.readouterr().err
     assert main(common + ["--map", str(tmp_path / "map_cam.npy"), "--crop", "96,64"]) == 2
-    assert "larger than" in capsys.readouterr().err
+    assert "that fit the 48x64 image" in capsys.readouterr().err
     # localize.edge_align: the PnP estimate is kept beside the aligned one, both rigid
     toml = Path(tiny_set["toml"]).read_text().replace("[localize]\n", "[localize]\nedge_align = true\n")
     (tmp_path / "edges.toml").write_text(toml)

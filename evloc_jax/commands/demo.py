@@ -84,9 +84,12 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
     import time
 
+    from evloc_jax.commands.inputs import output_dir
+    from evloc_jax.data.samples import perturbation_path
     from evloc_jax.evaluation import evaluate
+    from evloc_jax.evaluation.report import write_json
     from evloc_jax.pose.localize import network_predictor
-    from evloc_jax.weights import load_model, resolve_config
+    from evloc_jax.weights import load_model_info, resolve_config
 
     start = time.time()
     ckpt = check_checkpoint(args.ckpt)
@@ -95,22 +98,22 @@ def run(args: argparse.Namespace) -> int:
     if crop[0] > args.height or crop[1] > args.width:
         raise ValueError(f"the checkpoint's crop {crop[0]}x{crop[1]} does not fit the simulated "
                          f"{args.height}x{args.width} image: raise --height/--width")
-    out = Path(args.out)
+    out = output_dir(args.out)
     data_dir = out / "data"
     name = simulate(data_dir, args, cfg.data.representation)
-    # the perturbations belong to this simulation: generated afresh from the seed with it
-    csv = data_dir / f"{name}_seed{args.seed}_perturbations.csv"
-    csv.unlink(missing_ok=True)
     data = dataclasses.replace(cfg.data, root=str(data_dir), test_sequence=name, test_camera="left",
-                               test_perturbations=str(csv), perturbation_seed=args.seed,
+                               test_perturbations="", perturbation_seed=args.seed,
                                margin=args.margin, cache_dir="", num_workers=0)
+    # the perturbations belong to this simulation: generated afresh from the seed with it
+    perturbation_path(data).unlink(missing_ok=True)
     cfg = dataclasses.replace(cfg, data=data)
-    model, variables = load_model(ckpt, cfg)
+    model, variables, source = load_model_info(ckpt, cfg)
     iters = cfg.localize.iters
     result = evaluate(cfg, network_predictor(model, variables, iters), out_dir=out,
                       overlays=args.overlays, progress=not args.no_progress,
                       title=f"evloc demo: simulated held-out sequence (seed {args.seed}), {ckpt.name}, "
                             f"{iters} iterations")
+    write_json(result.files["summary"], {**result.summary, "weights": source})
     print(result.table)
     print(f"wrote {result.files['csv']}, {result.files['summary']}, {result.files['errors_plot']} "
           f"and {len(result.files['overlays'])} overlays in {out} ({time.time() - start:.0f} s)")

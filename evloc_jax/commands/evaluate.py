@@ -30,24 +30,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from evloc_jax.commands.inputs import output_dir
     from evloc_jax.config import load_config
     from evloc_jax.evaluation import evaluate
+    from evloc_jax.evaluation.report import write_json
     from evloc_jax.pose.localize import network_predictor
-    from evloc_jax.weights import load_model
+    from evloc_jax.weights import load_model_info
 
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit {args.limit}: give at least 1 sample")
     if args.overlays < 0:
         raise ValueError(f"--overlays {args.overlays}: give 0 or more")
     cfg = load_config(args.config, overrides=args.set)
-    model, variables = load_model(args.ckpt, cfg)
-    out = cfg.eval.out_dir if args.out is None else args.out
+    out = output_dir(cfg.eval.out_dir if args.out is None else args.out)
+    model, variables, source = load_model_info(args.ckpt, cfg)
     sequence = cfg.data.test_sequence if args.split == "test" else (cfg.data.val_sequence
                                                                     or "validation share")
     result = evaluate(cfg, network_predictor(model, variables, cfg.localize.iters),
                       split=args.split, metric=args.metric, limit=args.limit, out_dir=out,
                       overlays=args.overlays, progress=not args.no_progress,
-                      title=f"{args.split}: {sequence}, {args.ckpt}, {cfg.localize.iters} iterations")
+                      title=f"{args.split}: {sequence}, weights {source}, "
+                            f"{cfg.localize.iters} iterations")
+    write_json(result.files["summary"], {**result.summary, "weights": source, "split": args.split})
     print(result.table)
     print(f"wrote {result.files['csv']}, {result.files['summary']}, {result.files['errors_plot']} "
           f"and {len(result.files['overlays'])} overlays in {out}")

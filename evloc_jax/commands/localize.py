@@ -26,17 +26,10 @@ from __future__ import annotations
 
 import argparse
 
+from evloc_jax.commands import inputs
+from evloc_jax.errors import UserError
+
 HELP = "localise one event window in a LiDAR map from an initial pose (prints and writes JSON)"
-
-
-def _floats(text: str, n: int, name: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        values = []
-    if len(values) != n:
-        raise ValueError(f"{name} must be {n} comma-separated numbers, got {text!r}")
-    return values
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,79 +53,67 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="localize.json", help="JSON output file")
 
 
-def _read_matrix(path: str):
-    import numpy as np
-
-    T = np.load(path) if path.endswith(".npy") else np.loadtxt(path)
-    T = np.asarray(T, np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"--pose {path}: expected a 4x4 matrix, got shape {T.shape}")
-    return T
-
-
-def _read_map(path: str):
-    import numpy as np
-
-    from evloc_jax.data.pcd import read_pcd
-
-    points = read_pcd(path) if path.endswith(".pcd") else np.load(path)
-    points = np.asarray(points, np.float64)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(f"--map {path}: expected (N, 3) points with N > 0, got shape {points.shape}")
-    return points
-
-
 def _event_input(args, cfg):
     """(frame (H, W, C) float32, intrinsics (4,) or None, window description)."""
     import numpy as np
 
     from evloc_jax.data.m3ed import EventWindow
     from evloc_jax.data.samples import event_frame
+    from evloc_jax.events.checks import EventError, check_events
 
     rep = cfg.data.representation
     if args.frame:
-        frame = np.asarray(np.load(args.frame), np.float32)
-        if frame.ndim != 3:
-            raise ValueError(f"--frame {args.frame}: expected (H, W, C), got shape {frame.shape}")
-        return frame, None, {"frame": args.frame}
+        path = inputs.input_file(args.frame, "--frame")
+        try:
+            frame = np.asarray(np.load(path, allow_pickle=False), np.float32)
+        except (ValueError, OSError, EOFError) as err:
+            raise UserError(f"--frame {path} is not a .npy array ({err})") from None
+        if frame.ndim != 3 or not np.all(np.isfinite(frame)) or frame.min() < 0 or frame.max() > 1:
+            raise UserError(f"--frame {path}: expected a finite (H, W, C) event frame in [0, 1], "
+                            f"got shape {frame.shape}")
+        return frame, None, {"frame": str(path)}
+    if args.t_end is not None and args.t_end < 0:
+        raise UserError(f"--t-end {args.t_end}: give the window's end in microseconds, >= 0")
     if args.h5:
-        from pathlib import Path
-
         from evloc_jax.data.m3ed import M3EDSequence
 
-        path = Path(args.h5)
+        path = inputs.input_file(args.h5, "--h5")
         if not path.name.endswith("_data.h5"):
-            raise ValueError(f"--h5 {path}: expected an M3ED <sequence>_data.h5 file")
+            raise UserError(f"--h5 {path}: expected an M3ED <sequence>_data.h5 file")
         if args.t_end is None:
-            raise ValueError("--h5 needs --t-end (window end in microseconds)")
+            raise UserError("--h5 needs --t-end (the window's end, microseconds)")
         seq = M3EDSequence(path.parent, path.name[:-len("_data.h5")], window_us=cfg.data.window_us)
         calib = seq.calib(args.camera)
         window = seq.events_between(args.t_end - cfg.data.window_us, args.t_end, args.camera)
         frame, _ = event_frame(window, rep, calib.height, calib.width)
         return frame, np.asarray(calib.intrinsics, np.float64), {
             "h5": str(path), "camera": args.camera, "t_end_us": args.t_end, "events": len(window.t)}
-    data = np.load(args.events)
+    path = inputs.input_file(args.events, "--events")
+    try:
+        data = dict(np.load(path, allow_pickle=False))
+    except (ValueError, OSError, EOFError) as err:
+        raise UserError(f"--events {path} is not an .npz archive ({err})") from None
     missing = [k for k in ("x", "y", "t", "p") if k not in data]
     if missing:
-        raise ValueError(f"--events {args.events}: missing arrays {missing} (need x, y, t, p)")
+        raise UserError(f"--events {path}: missing arrays {missing} (need x, y, t, p)")
     if "height" in data and "width" in data:
         h, w = int(data["height"]), int(data["width"])
     elif args.size:
-        h, w = (int(v) for v in _floats(args.size, 2, "--size"))
+        h, w = (int(v) for v in inputs.floats(args.size, 2, "--size"))
     else:
-        raise ValueError(f"--events {args.events} has no height/width arrays: pass --size H,W")
+        raise UserError(f"--events {path} has no height/width arrays: pass --size H,W")
+    try:  # the one event gate: sorted integer times, pixels inside the sensor, p in {0, 1}
+        check_events(data["x"], data["y"], data["t"], data["p"], h, w, name=f"--events {path}")
+    except EventError as err:
+        raise UserError(str(err)) from None
     t = np.asarray(data["t"], np.int64)
     t_end = int(t.max()) if args.t_end is None and len(t) else int(args.t_end or 0)
     t_start = t_end - cfg.data.window_us
     keep = (t > t_start) & (t <= t_end)
-    order = np.argsort(t[keep], kind="stable")
-    x, y = np.asarray(data["x"], np.int32)[keep][order], np.asarray(data["y"], np.int32)[keep][order]
-    if len(x) and (x.min() < 0 or y.min() < 0 or x.max() >= w or y.max() >= h):
-        raise ValueError(f"--events {args.events}: pixels outside the {w}x{h} image")
-    window = EventWindow(x, y, t[keep][order], np.asarray(data["p"], np.int8)[keep][order],
-                         t_start, t_end)
+    window = EventWindow(np.asarray(data["x"], np.int32)[keep], np.asarray(data["y"], np.int32)[keep],
+                         t[keep], np.asarray(data["p"], np.int8)[keep], t_start, t_end)
     frame, _ = event_frame(window, rep, h, w)
-    return frame, None, {"events_file": args.events, "t_end_us": t_end, "events": int(keep.sum())}
+    return frame, None, {"events_file": str(path), "t_end_us": t_end, "events": int(keep.sum())}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -142,29 +123,34 @@ def run(args: argparse.Namespace) -> int:
     from evloc_jax.evaluation.report import write_json
     from evloc_jax.geometry.camera import Intrinsics
     from evloc_jax.geometry.camera import crop as crop_intrinsics
+    from evloc_jax.geometry.se3 import check_se3
     from evloc_jax.pose.localize import localize
     from evloc_jax.weights import load_model, resolve_config
 
+    out = inputs.output_file(args.out)  # checked before the work, so no result is lost
     cfg = resolve_config(args.ckpt, args.config, args.set)
+    points = inputs.point_map(args.map)
+    T_world_init = inputs.rigid_pose(args.pose) if args.pose else None
     frame, intr, window = _event_input(args, cfg)
     if args.intrinsics:
-        intr = np.asarray(_floats(args.intrinsics, 4, "--intrinsics"), np.float64)
+        intr = np.asarray(inputs.floats(args.intrinsics, 4, "--intrinsics"), np.float64)
     if intr is None:
-        raise ValueError("pass --intrinsics fx,fy,cx,cy (pixels, full image)")
-    crop = (tuple(int(v) for v in _floats(args.crop, 2, "--crop")) if args.crop
+        raise UserError("pass --intrinsics fx,fy,cx,cy (pixels, full image)")
+    if not (intr[0] > 0 and intr[1] > 0):
+        raise UserError(f"--intrinsics {list(intr)}: the focal lengths fx, fy must be > 0 pixels")
+    crop = (tuple(int(v) for v in inputs.floats(args.crop, 2, "--crop")) if args.crop
             else tuple(cfg.data.crop))
     h, w = frame.shape[:2]
-    if crop[0] > h or crop[1] > w:
-        raise ValueError(f"crop {crop[0]}x{crop[1]} is larger than the {h}x{w} image: pass --crop H,W")
+    if crop[0] > h or crop[1] > w or min(crop) < 8 or crop[0] % 8 or crop[1] % 8:
+        raise UserError(f"--crop {crop[0]},{crop[1]} must be multiples of 8 that fit the {h}x{w} "
+                        "image: pass --crop H,W")
 
-    points = _read_map(args.map)
-    T_world_init = _read_matrix(args.pose) if args.pose else None
     if T_world_init is not None:  # world -> initial camera
         T = np.linalg.inv(T_world_init)
         points = points @ T[:3, :3].T + T[:3, 3]
     points = points.astype(np.float32)
     if not (points[:, 2] > 0).any():
-        raise ValueError(f"no map point of {args.map} lies in front of the initial camera: check "
+        raise UserError(f"no map point of {args.map} lies in front of the initial camera: check "
                          "--pose (camera -> world) and the map's frame")
     top, left = augment.crop_offset(h, w, crop, None)
     frame = np.ascontiguousarray(frame[top:top + crop[0], left:left + crop[1]])
@@ -174,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
     S, info = localize(frame, points, intr_crop, model, variables, options=cfg.localize,
                        edge=cfg.edge_align, max_depth=d.max_depth, kernel=d.occlusion_kernel,
                        threshold=d.occlusion_threshold)
+    check_se3(S, "the estimated pose")  # never a non-rigid result written
     S_inv = np.linalg.inv(S)
     aligned = cfg.localize.edge_align and info["success"]
     result = {
@@ -182,7 +169,8 @@ def run(args: argparse.Namespace) -> int:
         "num_inliers": info["num_inliers"], "edge_aligned": bool(aligned),
         "edge_points": info["edge_points"],
         "correction_translation_cm": float(np.linalg.norm(S_inv[:3, 3]) * 100.0),
-        "correction_rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(S[:3, :3]) - 1) / 2, -1, 1)))),
+        "correction_rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(S[:3, :3]) - 1) / 2,
+                                                                      -1, 1)))),
         "crop": list(crop), "crop_intrinsics": intr_crop.tolist(),
         "iters": cfg.localize.iters, "passes": cfg.localize.passes, "window": window,
     }
@@ -191,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
         result["T_world_cam_refined"] = (T_world_init @ S_inv).tolist()
     else:
         result["T_init_cam_refined"] = S_inv.tolist()
-    write_json(args.out, result)
+    write_json(out, result)
     if info["success"]:
         print(f"localised: {info['num_matches']} matches, {info['num_inliers']} inliers"
               + (f"; then aligned the map's edges with the events ({info['edge_points']} edge "
@@ -202,5 +190,5 @@ def run(args: argparse.Namespace) -> int:
           f"{result['correction_rotation_deg']:.3f} deg")
     key = "T_world_cam_refined" if T_world_init is not None else "T_init_cam_refined"
     print(f"{key} =\n{np.array2string(np.asarray(result[key]), precision=5, suppress_small=True)}")
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     return 0

@@ -62,12 +62,14 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from evloc_jax.commands.inputs import output_dir
     from evloc_jax.data.synthetic import build_world, simulate_sequence
     from evloc_jax.data.synthetic.presets import simulation_config
     from evloc_jax.data.synthetic.sequence import check_name
 
     if not args.out:
         raise ValueError("give --out DIR, the folder the sequences are written to")
+    output_dir(args.out)
     if args.sequences < 1:
         raise ValueError(f"--sequences {args.sequences}: give at least 1")
     config = simulation_config(args.preset, args.overrides)

@@ -32,6 +32,7 @@ from evloc_jax.data.splits import (
     train_perturbation,
     val_share_ids,
 )
+from evloc_jax.errors import MissingInputError
 from evloc_jax.geometry.depth import MAX_DEPTH, OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows
 
 SPLITS = ("train", "val", "test")
@@ -240,6 +241,12 @@ class SampleSource:
             self.ids = train_ids(counts, list(cfg.train_cameras), cfg.margin, cfg.val_share)
         elif split == "test":
             s = cfg.test_sequence
+            if cfg.test_perturbations and not Path(cfg.test_perturbations).is_file():
+                raise MissingInputError(
+                    f"data.test_perturbations = {cfg.test_perturbations!r} does not exist; a named "
+                    "file is only read (a typo must not make new perturbations): fix the path, or "
+                    "set data.test_perturbations = '' to generate one from "
+                    "data.perturbation_seed under data.cache_dir (or data.root)")
             self.ids = make_test_ids(s, counts[s], cfg.test_camera, cfg.margin)
             self.perturbations = load_test_perturbations(
                 perturbation_path(cfg), len(self.ids), seed=cfg.perturbation_seed, **box)

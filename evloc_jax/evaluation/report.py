@@ -10,13 +10,12 @@ evaluated samples.
 from __future__ import annotations
 
 import csv
-import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from evloc_jax.data import files
 
 
 def _stats(t_cm: np.ndarray, r_deg: np.ndarray) -> dict:
@@ -106,20 +105,6 @@ def format_table(summary: dict, title: str = "") -> str:
     return "\n".join(lines)
 
 
-def _atomic_text(path, write) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def write_csv(path, records: dict, fields) -> Path:
     """One row per sample, columns ``fields``; booleans as 0/1, floats with 6 significant digits."""
     def cell(v):
@@ -135,8 +120,12 @@ def write_csv(path, records: dict, fields) -> Path:
         for i in range(len(records[fields[0]])):
             w.writerow([cell(records[k][i]) for k in fields])
 
-    return _atomic_text(path, write)
+    with files.atomic_open(path, "w", newline="") as f:
+        write(f)
+    return Path(path)
 
 
 def write_json(path, obj) -> Path:
-    return _atomic_text(path, lambda f: json.dump(obj, f, indent=2))
+    """``obj`` as indented JSON, written whole or not at all (``data.files``)."""
+    files.write_json(path, obj, indent=2)
+    return Path(path)
