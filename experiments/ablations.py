@@ -1,6 +1,6 @@
 """Ablations at the synthetic small scale, one table (docs/results.md).
 
-    python experiments/ablations.py --data data/synthetic [--cache DIR] [--rows tsts,ts,...]
+    python -m experiments.ablations --data data/synthetic [--cache DIR] [--rows tsts,ts,...]
 
 Rows (every row: configs/synthetic_small.toml with a reduced budget, seed 0):
   tsts, ts, voxel       representation (method.md §3), OAM off, exact labels, from scratch: training
@@ -16,8 +16,8 @@ Rows (every row: configs/synthetic_small.toml with a reduced budget, seed 0):
 ``--bias-set`` adds config overrides to the biased-label rows (training and test), e.g.
 ``"data.crop=[128,160]"`` when ``--bias-init`` was trained on the whole sensor (the shipped chain).
 The one-cycle schedule spans the row's epochs + 100 steps (the release's length), so the lr ends at
-30-45 % of its peak; no validation. Then the evaluation of experiments/synthetic_benchmark.py on
-both held-out scenes (exact labels). ``--max-steps`` caps every row (smoke tests).
+30-45 % of its peak; no validation. Then the evaluation of experiments.synthetic_benchmark on
+both held-out scenes (exact labels, ``common.evaluate_sequences``). ``--max-steps`` caps every row (smoke tests).
 Each row is trained with ``evloc train`` into ``--runs/<row>``; a finished row's result is kept in
 ``<runs>/<row>/result.json`` and not redone. The table is printed and written to
 ``<runs>/table.md``.
@@ -26,15 +26,11 @@ Each row is trained with ``evloc train`` into ``--runs/<row>``; a finished row's
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
+from experiments.common import CONFIG, TEST_SEQUENCES, evaluate_sequences, train
 
 CLEAN = [f"synth_train_{k}" for k in range(10)]
 BIASED = ["synth_biased_0", "synth_biased_1"]
@@ -45,8 +41,7 @@ BIASED_BUDGET = [f"data.train_sequences={BIASED}", "data.representation='ts'", "
 ROWS = {
     "tsts": ("TSTS", CLEAN_BUDGET + ["data.representation='tsts'"]),
     "ts": ("TS", CLEAN_BUDGET + ["data.representation='ts'"]),
-    "voxel": ("voxel grid (10 bins)", CLEAN_BUDGET + ["data.representation='voxel'",
-                                                      "model.event_channels=10"]),
+    "voxel": ("voxel grid (10 bins)", CLEAN_BUDGET + ["data.representation='voxel'"]),
     "bias_off": ("biased labels, TS, OAM off", BIASED_BUDGET),
     "bias_oam_stop": ("biased labels, TS, OAM, gradient stop",
                       BIASED_BUDGET + ["model.oam=true", "train.oam_gradient='stop'"]),
@@ -58,10 +53,8 @@ BUDGET = ["train.val_every=1000", "train.keep=1", "train.log_every=10"]
 
 def run_row(name: str, data: str, runs: Path, max_steps: int | None, cache: str = "",
             bias_init: str = "", bias_overrides=()) -> dict:
-    from synthetic_benchmark import CONFIG, TEST_SEQUENCES, evaluate_sequences, train
-
     from evloc_jax.config import load_config
-    from evloc_jax.pose.weights import load_model
+    from evloc_jax.weights import load_model
 
     workdir = runs / name
     done = workdir / "result.json"
@@ -113,7 +106,7 @@ def table(results) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="data/synthetic")
     p.add_argument("--runs", default="runs/ablations")
@@ -125,12 +118,12 @@ def main() -> int:
     p.add_argument("--bias-set", dest="bias_overrides", action="append", default=[],
                    help="config override of the biased-label rows (training and test), e.g. "
                         "\"data.crop=[128,160]\" for a --bias-init trained on the whole sensor")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     names = [r.strip() for r in a.rows.split(",") if r.strip()]
     for n in names:
         if n not in ROWS:
             raise SystemExit(f"unknown row {n!r}; choose from {list(ROWS)}")
-    from synthetic_data import GROUPS, simulate
+    from experiments.synthetic_data import GROUPS, simulate
 
     simulate(a.data, CLEAN + GROUPS["test"] + BIASED)  # the sequences the rows train and test on
     runs = Path(a.runs)

@@ -1,32 +1,28 @@
 """The training chain behind the shipped checkpoint: five runs of ``evloc train``, each from the last.
 
-    python experiments/synthetic_chain.py --data data/synthetic --cache data/synthetic_cache \
+    python -m experiments.synthetic_chain --data data/synthetic --cache data/synthetic_cache \
         [--runs runs] [--export evloc_jax/assets/demo_small.pth] [--dry-run]
 
 Every stage is ``evloc train --config configs/synthetic_small.toml`` with the overrides of its row
 in ``STAGES`` (scenes, crop, learning rate, seed, pose loss), one one-cycle epoch (5 % warm-up)
 starting from the previous stage's weights (``train.init_from``); the first stage is the config
-as it is (seventh session, 87 min). The stages are the sessions' stages 1, 2, 4, 6 and 8 of
-docs/results.md; on this 2-core CPU they take 87 + 43 + 57 + 43 + 30 = 260 min, over the issue's
-2 h budget. A stage whose run folder (``--runs``/<name>) already holds ``checkpoints/latest`` is
-not trained again, so an interrupted chain resumes at its first missing stage. Then the last
-stage's weights are exported in float16 (``synthetic_benchmark.export_half``) to ``--export``
-with the config beside it, its crop set to the whole sensor the last stages trained on.
-Needs the simulated data and the cache of docs/results.md ("Reproduce"); ``--dry-run`` prints
-the commands.
+as it is (87 min). The stages are stages 1, 2, 4, 6 and 8 of docs/results.md; on a 2-core CPU
+they take 87 + 43 + 57 + 43 + 30 = 260 min. A stage whose run folder (``--runs``/<name>) already
+holds ``checkpoints/latest`` is not trained again, so an interrupted chain resumes at its first
+missing stage. Then the last stage's weights are exported in float16 (``common.export_half``) to
+``--export`` with the config beside it, its crop set to the whole sensor the last stages trained
+on. Needs the simulated data and the cache of docs/results.md ("Reproduce"); ``--dry-run``
+prints the commands.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
+from experiments.common import CONFIG, ROOT, export_half, train
 
 WHOLE_SENSOR = "[128, 160]"  # (H, W) of the "small" simulator preset: the crop of stages 4.. and of the export
 
@@ -86,7 +82,7 @@ def whole_sensor_config(text: str) -> str:
     return "".join(lines)
 
 
-def main() -> int:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="data/synthetic", help="folder of the simulated sequences")
     p.add_argument("--cache", default="data/synthetic_cache", help="the cache of `evloc preprocess`")
@@ -94,9 +90,7 @@ def main() -> int:
     p.add_argument("--export", default=str(ROOT / "evloc_jax" / "assets" / "demo_small.pth"),
                    help="where the last stage's float16 weights go (with <stem>.toml beside)")
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
-    a = p.parse_args()
-
-    from synthetic_benchmark import CONFIG, export_half, train
+    a = p.parse_args(argv)
 
     runs = Path(a.runs)
     common = [f"data.cache_dir='{a.cache}'", "data.num_workers=1"]

@@ -1,6 +1,6 @@
 """The simulated sequences of the synthetic benchmark and the ablations (docs/results.md).
 
-    python experiments/synthetic_data.py --out data/synthetic [--only train,test,biased]
+    python -m experiments.synthetic_data --out data/synthetic [--only train,test,biased]
 
 Every sequence is written once (an existing one is kept). Scenes come from the simulator's seed:
 training seeds 0..59 (0..5: 4 s, 6..59: 2 s); held-out test seeds 100, 101 (different rooms,
@@ -10,23 +10,20 @@ and the biased-label training sequences, which reuse seeds 0, 1 with a random la
 pose (up to 1 deg / 5 cm: the simulator's ground-truth offset knob), so their events are those of
 train_0/1 and only the labels differ.
 
-Sensor 160 x 128 px (focal 128 px; ``--focal-ratio`` / ``--map-spacing`` change the camera and the
-map for trials such as the sixth session's focal 256 px), 20 poses/s (windows of 100 ms overlap
-by half), flight speed 0.5 m/s; renders are spaced at least 1 ms apart
-(crossings in between are interpolated linearly by the simulator), which is about 10x cheaper
-than the default 0.1 ms floor on textured scenes.
+Sensor 160 x 128 px, focal 128 px (``--focal-ratio`` / ``--map-spacing`` change the camera and
+the map; focal 256 px, ``--focal-ratio 1.6 --map-spacing 0.03``, was tried: from scratch its
+validation EPE was 18.65 px, a quarter of its flows beyond the finest level's reach,
+docs/results.md), 20 poses/s (windows of 100 ms overlap by half), flight speed 0.5 m/s; renders
+are spaced at least 1 ms apart (crossings in between are interpolated linearly by the
+simulator), which is about 10x cheaper than the default 0.1 ms floor on textured scenes.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from evloc_jax.data.synthetic.presets import simulation_config  # noqa: E402
+from evloc_jax.data.synthetic.presets import simulation_config
 
 SENSOR = simulation_config("small")  # the shipped checkpoint's camera and flight
 BIAS = dict(gt_offset_deg=1.0, gt_offset_m=0.05)
@@ -57,7 +54,7 @@ def simulate(out: str, names, sensor: dict | None = None) -> None:
     unknown = [n for n in names if n not in SEQUENCES]
     if unknown:
         raise SystemExit(f"no simulator settings for {', '.join(unknown)}: "
-                         "experiments/synthetic_data.py SEQUENCES names the sequences it can simulate")
+                         "experiments.synthetic_data.SEQUENCES names the sequences it can simulate")
     for name in names:
         seed, duration, right, extra = SEQUENCES[name]
         files = [Path(out) / f"{name}{s}" for s in ("_data.h5", "_pose_gt.h5", "_global.pcd")]
@@ -72,20 +69,20 @@ def simulate(out: str, names, sensor: dict | None = None) -> None:
         print(f"{name}: seed {seed}, {duration} s, {events}, {time.time() - t0:.0f} s", flush=True)
 
 
-def main() -> int:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="data/synthetic", help="folder of the sequences")
     p.add_argument("--only", default="test,val,train,biased",
                    help="groups: train, test, val, biased, more (not in the default)")
     p.add_argument("--focal-ratio", type=float, default=SENSOR.focal_ratio,
                    help=f"focal length / width (default {SENSOR.focal_ratio}: the shipped "
-                        "checkpoint's camera; 1.6: the sixth session's focal-256 trial)")
+                        "checkpoint's camera; 1.6: focal 256 px, tried in docs/results.md)")
     p.add_argument("--map-spacing", type=float, default=SENSOR.map_spacing,
                    help=f"LiDAR map point spacing, m (default {SENSOR.map_spacing})")
     p.add_argument("--texture-contrast", type=float, default=SENSOR.texture_contrast,
                    help=f"contrast of the face textures in [0, 1] (default {SENSOR.texture_contrast}: "
-                        "plain faces; 0.3: data version 2 of the second to sixth sessions)")
-    a = p.parse_args()
+                        "plain faces; 0.3: data version 2 of docs/results.md)")
+    a = p.parse_args(argv)
     groups = [g.strip() for g in a.only.split(",")]
     unknown = [g for g in groups if g not in GROUPS]
     if unknown:

@@ -1,0 +1,1 @@
+"""EVLoc experiments: the synthetic benchmark, its training chain and ablations, benchmarks, diagnostics."""
