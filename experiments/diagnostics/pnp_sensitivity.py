@@ -1,16 +1,16 @@
 """How good must the flow be? PnP on the validation scene with the network's flow and with
 corrupted copies of the target flow (docs/results.md).
 
-    python experiments/pnp_sensitivity.py --ckpt runs/synthetic_small --data data/synthetic \
-        [--set "data.cache_dir='DIR'"] [--threshold 8] [--noise 4 8] [--scale 0.8] [--cell 8 32]
-        [--parallax 0.8 0.6]
+    python -m experiments.diagnostics.pnp_sensitivity --ckpt runs/synthetic_small \
+        --data data/synthetic [--set "data.cache_dir='DIR'"] [--threshold 8] [--noise 4 8]
+        [--scale 0.8] [--cell 8 32] [--parallax 0.8 0.6]
 
-Rows, each evaluated like ``evloc evaluate`` on ``data.test_sequence`` (for ``synthetic_small``:
-synth_val_0, never the held-out test scenes) with the PnP threshold ``--threshold``:
-  model            the network's flow (``eval.iters`` iterations);
+Rows, each evaluated like ``evloc evaluate`` on the config's validation split (``split="val"``;
+for ``synthetic_small``: synth_val_0, never a test scene) with the PnP threshold ``--threshold``:
+  model            the network's flow (``localize.iters`` iterations);
   target           the target flow itself: exact where supervised, 0 at the other depth pixels;
   ... on supervised pixels   the same predictor, but PnP sees only the pixels with a target
-                   (the depth input is cleared elsewhere after the flow is predicted);
+                   (the flow is NaN elsewhere, which drops those pixels from PnP);
   target x s       the target shrunk by ``--scale`` (an under-confident network);
   target + N(0, s) the target plus Gaussian noise of s px per component (``--noise``), seed 0,
                    independent per pixel;
@@ -34,14 +34,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
-
-from synthetic_benchmark import CONFIG_HELP, experiment_config  # noqa: E402
+from experiments.common import CONFIG_HELP, experiment_config, validation_split
 
 
 MIN_PIXELS = 10  # supervised pixels a sample needs before its flow is fitted or rescaled
@@ -53,15 +47,14 @@ def supervised(batch):
 
 
 def on_supervised_pixels(predict):
-    """``predict`` whose batch has its depth input cleared where there is no target, after the
-    flow is predicted (``evaluate`` solves PnP on ``batch["depth"]`` after calling ``predict``)."""
+    """``predict`` with its flow set to NaN where the batch has no target: PnP drops a pixel of
+    non-finite flow (``pose.pnp.correspondences``), so it sees only the supervised pixels, and the
+    EPE, taken over those pixels, is unchanged."""
     import numpy as np
 
     def wrapped(batch):
-        flow = predict(batch)
-        mask = supervised(batch)
-        batch["depth"] = np.where(mask[..., None], batch["depth"], 0).astype(batch["depth"].dtype)
-        return flow
+        flow = np.asarray(predict(batch), np.float32)
+        return np.where(supervised(batch)[..., None], flow, np.float32(np.nan))
     return wrapped
 
 
@@ -95,7 +88,7 @@ def scale_parallax(flow, inv_depth, mask, s):
     return out.astype(np.asarray(flow).dtype)
 
 
-def main() -> int:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="run folder or .pth")
     p.add_argument("--config", help=CONFIG_HELP)
@@ -108,7 +101,7 @@ def main() -> int:
                    help="scales of the target's inverse-depth term")
     p.add_argument("--only-model", action="store_true", help="only the model's row")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     if a.threshold <= 0 or any(c < 1 for c in a.cell):
         p.error("--threshold must be > 0 pixels and --cell >= 1")
 
@@ -116,15 +109,17 @@ def main() -> int:
     import numpy as np
 
     from evloc_jax.config import load_config
-    from evloc_jax.pose.evaluate import evaluate, memoised, model_predictor
-    from evloc_jax.pose.pnp import PnPOptions
-    from evloc_jax.pose.weights import load_model
+    from evloc_jax.evaluation import evaluate, memoised
+    from evloc_jax.pose.localize import network_predictor
     from evloc_jax.training.pose_loss import R_UNIT, T_UNIT, implied_pose_error
+    from evloc_jax.weights import load_model
 
     cfg = load_config(experiment_config(a.ckpt, a.config), [f"data.root='{a.data}'", *a.overrides])
-    cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, max_reproj_error=a.threshold))
+    cfg = dataclasses.replace(cfg, localize=dataclasses.replace(cfg.localize,
+                                                                max_reproj_error=a.threshold))
+    split = validation_split(cfg)
     model, variables = load_model(a.ckpt, cfg)
-    net = memoised(model_predictor(model, variables, cfg.eval.iters))  # shared by the model rows
+    net = memoised(network_predictor(model, variables, cfg.localize.iters))  # the model rows
     sums = np.zeros(3)  # EPE, k, EPE after the scale k (sums over samples)
     count = [0]
     fits = []  # (target, model) parallax_fit coefficients per sample
@@ -188,12 +183,11 @@ def main() -> int:
     rows += [(f"target, parallax x {s:g}, supervised pixels", parallax_scaled(s)) for s in a.parallax]
     if a.only_model:
         rows = rows[:1]
-    print(f"validation: {cfg.data.test_sequence}, weights {a.ckpt}, PnP threshold {a.threshold:g} px, "
-          f"{cfg.eval.iters} iterations")
+    print(f"{split}, weights {a.ckpt}, PnP threshold {a.threshold:g} px, "
+          f"{cfg.localize.iters} iterations")
     print(f"{'flow':44s} {'t ratio':>7} {'r ratio':>7} {'outl.':>5} {'EPE':>6}")
     for name, predict in rows:
-        s = evaluate(cfg, predict, progress=False, overlays=0,
-                     pnp_options=PnPOptions(max_reproj_error=a.threshold)).summary
+        s = evaluate(cfg, predict, split="val", progress=False, overlays=0).summary
         i_, r_ = s["initial"], s["refined"]
         print(f"{name:44s} {r_['t_median_cm'] / i_['t_median_cm']:>7.3f} "
               f"{r_['r_median_deg'] / i_['r_median_deg']:>7.3f} {s['outliers']:>5d} {s['epe_px']:>6.2f}",

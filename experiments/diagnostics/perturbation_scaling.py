@@ -1,10 +1,10 @@
 """What the network does with small, translation-only and rotation-only perturbations.
 
-    python experiments/perturbation_scaling.py --ckpt RUN_OR_PTH --data data/synthetic \
+    python -m experiments.diagnostics.perturbation_scaling --ckpt RUN_OR_PTH --data data/synthetic \
         [--set "data.cache_dir='DIR'"] [--threshold 8] [--iters 12]
 
-Evaluates like ``evloc evaluate`` on ``data.test_sequence`` (for ``synthetic_small``: synth_val_0,
-never the held-out test scenes), with the validation perturbation CSV rescaled per row:
+Evaluates like ``evloc evaluate`` on the config's validation split (``split="val"``; for
+``synthetic_small``: synth_val_0, never a test scene), with its perturbations rescaled per row:
 
   full      the CSV as it is;
   t only    its translations, no rotation;      r only    its rotations, no translation;
@@ -22,14 +22,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
-
-from synthetic_benchmark import CONFIG_HELP, experiment_config  # noqa: E402
+from experiments.common import CONFIG_HELP, experiment_config, validation_split
 
 ROWS = (("full", 1.0, 1.0), ("t only", 1.0, 0.0), ("r only", 0.0, 1.0), ("half", 0.5, 0.5),
         ("tiny", 0.02, 0.02))
@@ -57,7 +52,7 @@ def affine_residual(residual, mask):
     return float(d[:, 0].mean()), float(d[:, 1].mean()), float(rot), float((cu[1] + cv[2]) / 2)
 
 
-def main() -> int:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", required=True, help="run folder, checkpoints/latest or .pth")
     p.add_argument("--config", help=CONFIG_HELP)
@@ -66,35 +61,33 @@ def main() -> int:
     p.add_argument("--threshold", type=float, default=8.0, help="PnP inlier threshold, px")
     p.add_argument("--out", default="runs/perturbation_scaling", help="folder for the scaled CSVs")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     if a.iters < 1 or a.threshold <= 0:
         p.error("--iters must be >= 1 and --threshold > 0 pixels")
 
     import numpy as np
 
     from evloc_jax.config import load_config
-    from evloc_jax.data.samples import perturbation_path
+    from evloc_jax.data.samples import SampleSource
+    from evloc_jax.evaluation import evaluate
     from evloc_jax.geometry import se3
-    from evloc_jax.pose.evaluate import evaluate, model_predictor
-    from evloc_jax.pose.weights import load_model
+    from evloc_jax.pose.localize import network_predictor
+    from evloc_jax.weights import load_model
 
     cfg = load_config(experiment_config(a.ckpt, a.config), [f"data.root='{a.data}'", *a.overrides])
-    source_csv = perturbation_path(cfg.data)
-    if not source_csv.exists():
-        p.error(f"perturbation file {source_csv} does not exist: run evloc evaluate once, or set "
-                "data.test_perturbations")
-    params = np.asarray(se3.read_perturbations(source_csv), np.float64)
+    split = validation_split(cfg)
+    params = np.asarray(SampleSource(cfg.data, "val").perturbations, np.float64)
     model, variables = load_model(a.ckpt, cfg)
-    base = model_predictor(model, variables, a.iters)
+    base = network_predictor(model, variables, a.iters)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"{cfg.data.test_sequence} ({cfg.data.test_camera}), perturbations {source_csv}, "
-          f"weights {a.ckpt}, {a.iters} iterations, PnP {a.threshold:g} px")
+    name = cfg.data.val_sequence or "val_share"
+    print(f"{split}, weights {a.ckpt}, {a.iters} iterations, PnP {a.threshold:g} px")
     print(f"{'row':8} {'init t':>7} {'init r':>6} {'ref t':>7} {'ref r':>6} {'EPE':>5}  "
           f"{'dx':>11} {'dy':>11} {'rot deg':>11} {'scale':>13}")
-    for name, st, sr in ROWS:
+    for row, st, sr in ROWS:
         scaled = params * np.array([st] * 3 + [sr] * 3)
-        csv = out / f"{cfg.data.test_sequence}_{cfg.data.test_camera}_{name.replace(' ', '_')}.csv"
+        csv = out / f"{name}_{cfg.data.val_camera}_{row.replace(' ', '_')}.csv"
         se3.write_perturbations(csv, scaled)
         fits = []
 
@@ -106,14 +99,14 @@ def main() -> int:
                     fits.append(affine_residual(flow[j] - np.asarray(batch["flow"][j]), mask[j]))
             return flow
 
-        c = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, test_perturbations=str(csv)),
-                                eval=dataclasses.replace(cfg.eval, iters=a.iters,
-                                                         max_reproj_error=a.threshold))
-        s = evaluate(c, predict, progress=False, overlays=0).summary  # PnP at eval.max_reproj_error
+        c = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, val_perturbations=str(csv)),
+                                localize=dataclasses.replace(cfg.localize, iters=a.iters,
+                                                             max_reproj_error=a.threshold))
+        s = evaluate(c, predict, split="val", progress=False, overlays=0).summary
         f = np.asarray(fits)
         cols = "  ".join(f"{m:>+6.2f}+-{sd:<4.2f}" for m, sd in zip(f.mean(0)[:3], f.std(0)[:3]))
         i_, r_ = s["initial"], s["refined"]
-        print(f"{name:8} {i_['t_median_cm']:>7.2f} {i_['r_median_deg']:>6.2f} {r_['t_median_cm']:>7.2f} "
+        print(f"{row:8} {i_['t_median_cm']:>7.2f} {i_['r_median_deg']:>6.2f} {r_['t_median_cm']:>7.2f} "
               f"{r_['r_median_deg']:>6.2f} {s['epe_px']:>5.2f}  {cols}  "
               f"{f[:, 3].mean():>+6.3f}+-{f[:, 3].std():.3f}", flush=True)
     return 0

@@ -4,7 +4,8 @@ Simulates one short sequence (or reads an existing one with --data/--pose/--pcd)
 100 ms event window ending at a pose time, and writes a PNG with three panels: the event frame
 (red = positive, blue = negative polarity), the map projected at the labelled pose (plain-numpy
 z-buffer, colour = depth) and the two overlaid. Run:
-    python experiments/simulate_preview.py --out /tmp/preview --width 320 --height 240 --duration 0.5
+    python -m experiments.diagnostics.simulate_preview --out preview_out --width 320 --height 240 \
+        --duration 0.5
 """
 
 from __future__ import annotations
