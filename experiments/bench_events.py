@@ -1,7 +1,7 @@
 """Speed of the event representations (events per second) against plain loops and numpy.
 
-    /work/venv/bin/python experiments/bench_events.py            # 1 M events, 100 ms, 1280 x 720
-    /work/venv/bin/python experiments/bench_events.py --events 100000   # a quick run
+    python -m experiments.bench_events                   # 1 M events, 100 ms, 1280 x 720
+    python -m experiments.bench_events --events 100000   # a quick run
 
 The events are synthetic but structured like a real window: straight edges moving across the
 sensor (each edge fires one polarity, with some flips) plus 20 % uniform noise, sorted by time,

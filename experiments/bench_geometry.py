@@ -1,7 +1,7 @@
 """Speed of the depth map + occlusion filter (method.md §4): jitted JAX against plain vectorised numpy.
 
-Run from the repository root (after ``pip install -e .``, or with ``PYTHONPATH=.``):
-    python experiments/bench_geometry.py [--points 1000000] [--height 600] [--width 960] [--repeats 7]
+Run from the repository root (after ``pip install -e .``):
+    python -m experiments.bench_geometry [--points 1000000] [--height 600] [--width 960] [--repeats 7]
 
 The scene: ``--points`` map points in view of a 600 x 960 camera, on a smooth surface with
 5 mm noise (a LiDAR-like local map). Reported: compile time of the jitted function, then the median

@@ -2,12 +2,13 @@
 in the same process, on the same world, with the outputs compared.
 
 The baseline package is taken with ``git show REF:evloc_jax/data/synthetic/*.py`` into a temporary
-directory and imported under another name, so both code paths run back to back in one process
-(the machine is shared and noisy: compare ratios, not absolute numbers). Per variant and camera it
+directory and imported under another name (from that directory, by its file location), so both
+code paths run back to back in one process (the machine is shared and noisy: compare ratios, not
+absolute numbers). Per variant and camera it
 prints CPU seconds (``time.process_time``, all threads), wall seconds, full renders, tile renders,
 events, and the fraction of the last 3 ms's events within 2 px of a log-intensity edge at a few
 probe times (as ``tests/test_synthetic_events.py``). Run:
-    PYTHONPATH=. nice -n 19 python experiments/bench_simulator.py --duration 1 [--ref main] [--repeat 1]
+    nice -n 19 python -m experiments.bench_simulator --duration 1 [--ref main] [--repeat 1]
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ def api(pkg: str) -> SimpleNamespace:
 
 
 def load_ref(ref: str, tmp: Path):
-    """Import the synthetic package of git ``ref`` as ``_synth_ref``: its ``api`` and config module."""
+    """Import the synthetic package of git ``ref`` as ``_synth_<ref>`` from a copy under ``tmp``:
+    its ``api`` and config module."""
     name = "_synth_" + re.sub(r"\W", "_", ref)
     root = Path(subprocess.check_output(["git", "rev-parse", "--show-toplevel"], text=True).strip())
     files = subprocess.check_output(["git", "ls-tree", "--name-only", f"{ref}:{PKG}"], cwd=root, text=True).split()
@@ -52,7 +54,12 @@ def load_ref(ref: str, tmp: Path):
         if f.endswith(".py"):
             src = subprocess.check_output(["git", "show", f"{ref}:{PKG}/{f}"], cwd=root, text=True)
             (dst / f).write_text(src.replace("evloc_jax.data.synthetic", name))
-    sys.path.insert(0, str(tmp))
+    # the copy is a package of its own: its submodules are found through its __path__ (dst)
+    spec = importlib.util.spec_from_file_location(name, dst / "__init__.py",
+                                                  submodule_search_locations=[str(dst)])
+    package = importlib.util.module_from_spec(spec)
+    sys.modules[name] = package
+    spec.loader.exec_module(package)
     return api(name), importlib.import_module(f"{name}.config")
 
 
