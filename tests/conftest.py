@@ -28,19 +28,6 @@ from evloc_jax.data.pcd import write_pcd
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def import_experiment(name: str):
-    """The module ``experiments/<name>.py`` (experiments/ is not a package; sys.path is restored)."""
-    import importlib
-    import sys
-
-    folder = str(REPO_ROOT / "experiments")
-    sys.path.insert(0, folder)
-    try:
-        return importlib.import_module(name)
-    finally:
-        sys.path.remove(folder)
-
-
 def shared_dir() -> Path:
     return Path(os.environ.get("EVLOC_SHARED", REPO_ROOT.parent / "shared"))
 

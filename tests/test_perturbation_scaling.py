@@ -1,13 +1,9 @@
-"""experiments/perturbation_scaling.affine_residual on fields with a known answer."""
+"""experiments.diagnostics.perturbation_scaling.affine_residual on fields with a known answer."""
 
 import numpy as np
 import pytest
-from conftest import import_experiment  # tests/ is on sys.path (rootdir)
 
-
-@pytest.fixture(scope="module")
-def affine_residual():
-    return import_experiment("perturbation_scaling").affine_residual
+from experiments.diagnostics.perturbation_scaling import affine_residual
 
 
 def _grid(h, w):
@@ -15,7 +11,7 @@ def _grid(h, w):
     return xs - w / 2, ys - h / 2
 
 
-def test_rotation_scale_and_shift_are_recovered(affine_residual):
+def test_rotation_scale_and_shift_are_recovered():
     h, w = 24, 32
     x, y = _grid(h, w)
     mask = np.random.default_rng(0).random((h, w)) < 0.3
@@ -31,7 +27,7 @@ def test_rotation_scale_and_shift_are_recovered(affine_residual):
     assert scale == pytest.approx((1 + s) * c - 1, abs=1e-9)
 
 
-def test_a_pure_shift_has_no_rotation_or_scale(affine_residual):
+def test_a_pure_shift_has_no_rotation_or_scale():
     mask = np.zeros((10, 12), bool)
     mask[2:8, 3:9] = True
     field = np.zeros((10, 12, 2))
@@ -39,7 +35,7 @@ def test_a_pure_shift_has_no_rotation_or_scale(affine_residual):
     assert affine_residual(field, mask) == pytest.approx((2.0, -3.0, 0.0, 0.0), abs=1e-9)
 
 
-def test_too_few_pixels_are_refused(affine_residual):
+def test_too_few_pixels_are_refused():
     mask = np.zeros((4, 4), bool)
     mask[0, 0] = mask[1, 1] = True
     with pytest.raises(ValueError, match=">= 3 masked pixels"):

@@ -1,4 +1,4 @@
-"""experiments/synthetic_chain.py: the stages chain up, their overrides are valid config, and the
+"""experiments.synthetic_chain: the stages chain up, their overrides are valid config, and the
 whole-sensor config of the export is the committed config with one line changed."""
 
 from __future__ import annotations
@@ -6,15 +6,13 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
-from conftest import REPO_ROOT, import_experiment  # tests/ is on sys.path (rootdir)
+from conftest import REPO_ROOT  # tests/ is on sys.path (rootdir)
+
+from experiments import common
+from experiments import synthetic_chain as chain
 
 
-@pytest.fixture(scope="module")
-def chain():
-    return import_experiment("synthetic_chain")
-
-
-def test_each_stage_starts_from_the_one_before(chain):
+def test_each_stage_starts_from_the_one_before():
     names = [s.name for s in chain.STAGES]
     assert len(set(names)) == len(names)
     assert chain.STAGES[0].init is None and chain.STAGES[0].overrides(REPO_ROOT / "runs") == []
@@ -23,7 +21,7 @@ def test_each_stage_starts_from_the_one_before(chain):
         assert stage.train_sequences and stage.lr > 0
 
 
-def test_stage_overrides_load_as_config(chain, tmp_path):
+def test_stage_overrides_load_as_config(tmp_path):
     from evloc_jax.config import load_config
 
     config = REPO_ROOT / "configs" / "synthetic_small.toml"
@@ -42,7 +40,7 @@ def test_stage_overrides_load_as_config(chain, tmp_path):
         assert dataclasses.replace(model, image_size=base.model.image_size) == base.model
 
 
-def test_whole_sensor_config_changes_only_the_crop(chain, tmp_path):
+def test_whole_sensor_config_changes_only_the_crop(tmp_path):
     from evloc_jax.config import load_config
 
     config = REPO_ROOT / "configs" / "synthetic_small.toml"
@@ -59,15 +57,17 @@ def test_whole_sensor_config_changes_only_the_crop(chain, tmp_path):
 
 def test_experiment_scripts_read_the_config_beside_a_pth(tmp_path):
     """--config wins; else a .pth's own .toml (the shipped checkpoint's whole-sensor crop); else
-    configs/synthetic_small.toml. perturbation_scaling, pnp_sensitivity and tune_on_validation
-    use the same rule as synthetic_benchmark."""
-    bench = import_experiment("synthetic_benchmark")
+    configs/synthetic_small.toml. The benchmark, the diagnostics and tune_on_validation use the
+    one rule of experiments.common."""
+    from experiments import synthetic_benchmark, tune_on_validation
+    from experiments.diagnostics import perturbation_scaling, pnp_sensitivity
+
     shipped = REPO_ROOT / "evloc_jax" / "assets" / "demo_small.pth"
-    assert bench.experiment_config(str(shipped)) == str(shipped.with_suffix(".toml"))
-    assert bench.experiment_config(str(shipped), "other.toml") == "other.toml"
+    assert common.experiment_config(str(shipped)) == str(shipped.with_suffix(".toml"))
+    assert common.experiment_config(str(shipped), "other.toml") == "other.toml"
     bare = tmp_path / "bare.pth"
     bare.write_bytes(b"")
-    assert bench.experiment_config(str(bare)) == str(bench.CONFIG)
-    assert bench.experiment_config(None) == str(bench.CONFIG)
-    for name in ("perturbation_scaling", "pnp_sensitivity", "tune_on_validation"):
-        assert import_experiment(name).experiment_config is bench.experiment_config
+    assert common.experiment_config(str(bare)) == str(common.CONFIG)
+    assert common.experiment_config(None) == str(common.CONFIG)
+    for module in (synthetic_benchmark, perturbation_scaling, pnp_sensitivity, tune_on_validation):
+        assert module.experiment_config is common.experiment_config
