@@ -125,7 +125,9 @@ def main(argv=None) -> int:
             raise SystemExit(f"unknown row {n!r}; choose from {list(ROWS)}")
     from experiments.synthetic_data import GROUPS, simulate
 
-    simulate(a.data, CLEAN + GROUPS["test"] + BIASED)  # the sequences the rows train and test on
+    # the sequences the rows train and test on, and the config's validation scene, which
+    # `evloc train` opens (its val_every = 1000 never validates within a row's epochs)
+    simulate(a.data, CLEAN + GROUPS["val"] + GROUPS["test"] + BIASED)
     runs = Path(a.runs)
     results = []
     for n in names:
