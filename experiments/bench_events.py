@@ -1,7 +1,7 @@
 """Speed of the event representations (events per second) against plain loops and numpy.
 
-    /work/venv/bin/python experiments/bench_events.py            # 1 M events, 100 ms, 1280 x 720
-    /work/venv/bin/python experiments/bench_events.py --events 100000   # a quick run
+    python -m experiments.bench_events                   # 1 M events, 100 ms, 1280 x 720
+    python -m experiments.bench_events --events 100000   # a quick run
 
 The events are synthetic but structured like a real window: straight edges moving across the
 sensor (each edge fires one polarity, with some flips) plus 20 % uniform noise, sorted by time,
@@ -66,7 +66,8 @@ def tsts_python(x, y, t, p, height, width, radius=6, alpha=15.0, r=1, beta=0.7):
     alpha = np.float32(alpha)
     for i in range(len(t)):
         xi, yi, ti, ci = int(x[i]), int(y[i]), np.float32(t[i]), 0 if p[i] > 0 else 1
-        y0, y1, x0, x1 = max(yi - radius, 0), min(yi + radius + 1, height), max(xi - radius, 0), min(xi + radius + 1, width)
+        y0, y1 = max(yi - radius, 0), min(yi + radius + 1, height)
+        x0, x1 = max(xi - radius, 0), min(xi + radius + 1, width)
         w = S[ci, y0:y1, x0:x1]
         act = w > 0
         w[act] = np.maximum(w[act] - (ti - w[act]) / alpha, np.float32(0))
