@@ -10,8 +10,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 SCRIPT = textwrap.dedent("""
-    import json, sys
-    sys.path.insert(0, "tests")
+    import json
     import jax, numpy as np, optax
     from conftest import StandIn, synthetic_batches, tiny_config
     from evloc_jax.training import parallel
@@ -60,7 +59,7 @@ SCRIPT = textwrap.dedent("""
 
 def test_sharded_step_equals_single_device_step():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+               JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]))
     proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -74,7 +73,7 @@ def test_sharded_step_equals_single_device_step():
 
 def test_batch_that_does_not_split_is_refused():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+               JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]))
     code = textwrap.dedent("""
         import numpy as np
         from evloc_jax.training import parallel
