@@ -584,8 +584,8 @@ def test_padding_is_not_checked_and_the_device_form_is_checked_too():
 
 
 def test_pipeline_gate_runs_before_the_jitted_representation():
-    from evloc_jax.data.m3ed import EventWindow
     from evloc_jax.data.samples import event_frames
+    from evloc_jax.data.types import EventWindow
 
     x, y, t, p = _events()
     good = EventWindow(x, y, t, p, 0, 50_000)

@@ -57,8 +57,8 @@ def _event_input(args, cfg):
     """(frame (H, W, C) float32, intrinsics (4,) or None, window description)."""
     import numpy as np
 
-    from evloc_jax.data.m3ed import EventWindow
     from evloc_jax.data.samples import event_frame
+    from evloc_jax.data.types import EventWindow
     from evloc_jax.events.checks import EventError, check_events
 
     rep = cfg.data.representation

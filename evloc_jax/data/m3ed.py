@@ -16,40 +16,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
 from evloc_jax.data import h5util, splits
 from evloc_jax.data.pcd import read_pcd
+from evloc_jax.data.types import CameraCalib, EventWindow
 from evloc_jax.errors import BadDataError
 from evloc_jax.events.checks import EventError, check_events, check_index_map, check_sorted
 
 CAMERAS = ("left", "right")
-
-
-class CameraCalib(NamedTuple):
-    """Calibration of one event camera: intrinsics (4,) [fx, fy, cx, cy] pixels, distortion model
-    name and coefficients, resolution, and ``T_cam_lidar`` (4, 4) float64 (LiDAR -> this camera)."""
-
-    intrinsics: np.ndarray
-    distortion_model: str
-    distortion_coeffs: np.ndarray
-    width: int
-    height: int
-    T_cam_lidar: np.ndarray
-
-
-class EventWindow(NamedTuple):
-    """Events of one window: x, y (N,) int32 pixels, t (N,) int64 us, p (N,) int8 0/1, and the
-    window ``(t_start, t_end]`` in us."""
-
-    x: np.ndarray
-    y: np.ndarray
-    t: np.ndarray
-    p: np.ndarray
-    t_start: int
-    t_end: int
 
 
 def _as_str(v) -> str:

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from evloc_jax.data import h5util, splits
-from evloc_jax.data.m3ed import CameraCalib, EventWindow, local_map_cols
+from evloc_jax.data.m3ed import local_map_cols
+from evloc_jax.data.types import CameraCalib, EventWindow
 from evloc_jax.errors import BadDataError
 from evloc_jax.events.checks import EventError, check_events, check_sorted
 
