@@ -57,7 +57,7 @@ def check_checkpoint(path) -> Path:
         raise FileNotFoundError(
             f"demo checkpoint {path} does not exist"
             + (" (the shipped checkpoint is missing from this install: reinstall evloc-jax, or "
-               "train one (docs/results.md: `python experiments/synthetic_chain.py` writes it) "
+               "train one (docs/results.md: `python -m experiments.synthetic_chain` writes it) "
                "or pass --ckpt with a run folder or .pth)" if shipped else
                ": pass --ckpt with a training run folder, its checkpoints/ folder or a .pth"))
     return path

@@ -43,7 +43,7 @@ def surface_variation(points, valid, cell: float = 0.06):
         valid: (N,) bool; invalid points are neither scored nor anyone's neighbours.
         cell: voxel edge in metres; the neighbourhood is a cube of 3 ``cell`` (choose ~1.5-2
             times the map's point spacing: 0.06 for the synthetic maps' 3.5 cm, as
-            ``eval.edge_cell``).
+            ``edge_align.cell``).
     """
     points = jnp.asarray(points, jnp.float32)
     valid = jnp.asarray(valid, bool)

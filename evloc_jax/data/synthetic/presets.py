@@ -5,7 +5,7 @@
 in ``SimulationConfig``, and a preset lists only what differs from it.
 
 ``"small"``: the camera and flight of the shipped small checkpoint's training data
-(``experiments/synthetic_data.py``) and of the demo's held-out sequence, which must match: the
+(``python -m experiments.synthetic_data``) and of the demo's held-out sequence, which must match: the
 network only knows this focal length, resolution, event density and pose rate.
 160 x 128 px (focal ``0.8 * 160`` = 128 px, the default ``focal_ratio``), 20 poses/s (100 ms
 windows overlapping by half), 0.5 m/s flight, one sample per pixel, renders at least 1 ms apart
@@ -16,7 +16,7 @@ meet or occlude, which is what a network that sees only depth can match (face te
 contrast 0.3, data version 2 in docs/results.md, add events that no depth edge explains); LiDAR
 map points every 3.5 cm (``map_spacing``), about 1.5 px apart at 3 m, so the depth input and the
 supervised target flow cover ~4x the pixels of the 7 cm default (docs/results.md).
-Focal 256 px (``focal_ratio`` 1.6, ``experiments/synthetic_data.py --focal-ratio``) was tried: a
+Focal 256 px (``focal_ratio`` 1.6, ``python -m experiments.synthetic_data --focal-ratio``) was tried: a
 pixel of flow error costs half the angle, but from scratch the network learned far slower
 (docs/results.md), so the shipped camera stays at 128 px.
 """
