@@ -33,7 +33,7 @@ class DataConfig:
     # sequence's poses, left out of training; both empty/0: no validation (no best checkpoint)
     val_sequence: str = ""
     val_camera: str = "left"
-    val_perturbations: str = ""  # CSV as test_perturbations; "" = drawn from perturbation_seed
+    val_perturbations: str = ""  # CSV as test_perturbations; "" = drawn from perturbation_seed + 1
     val_share: float = 0.0
     val_on_test: bool = False  # allow val_sequence = test_sequence (selecting on the test set)
     test_sequence: str = ""

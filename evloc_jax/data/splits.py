@@ -87,8 +87,8 @@ def read_perturbation_file(path: str | os.PathLike, n: int) -> np.ndarray:
     params = np.asarray(se3.read_perturbations(path), np.float64)
     if params.shape != (n, 6):
         raise ValueError(f"perturbation file {path} has {len(params)} rows, the split has "
-                         f"{n} samples: use the file made for this split, or delete it to "
-                         f"generate a new one")
+                         f"{n} samples: use the file made for this split (or, for a test set, "
+                         "set data.test_perturbations = '' to generate one from the seed)")
     return params
 
 
