@@ -173,9 +173,10 @@ def test_an_empty_window_is_a_failure_not_a_pose(inputs, capsys):
     assert main(localize_args(inputs, **{"--frame": None, "--events": str(d / "ev.npz"),
                                          "--t-end": late})) == 0
     out = capsys.readouterr().out
-    assert "NOT localised (no event in the window)" in out and "localised:" not in out
+    assert "NOT localised (too few events in the window (0 event pixels))" in out
+    assert "localised:" not in out
     result = json.loads((d / "o.json").read_text())
-    assert not result["success"] and result["status"] == "no event in the window"
+    assert not result["success"] and result["status"] == "too few events in the window (0 event pixels)"
     np.testing.assert_array_equal(result["S_init_to_refined"], np.eye(4))
 
 

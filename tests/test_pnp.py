@@ -438,7 +438,7 @@ def test_localize_with_stand_in_network_recovers_pose():
     np.testing.assert_array_equal(pose, np.eye(4))
     pose, info = localize(np.zeros_like(events), points_of(depth), INTR, model, variables,
                           options=options, kernel=1)
-    assert not info["success"] and info["status"] == NO_EVENTS
+    assert not info["success"] and info["status"] == f"{NO_EVENTS} (0 event pixels)"
     np.testing.assert_array_equal(pose, np.eye(4))
 
 

@@ -16,7 +16,7 @@ perturbation there).
 
 Per sample: the errors of the initial pose (identity estimate) and of the estimate ("exact" or
 "reference", ``pose.errors``), the first pass's EPE and F1 against the target flow. A failed
-window (PnP failure, no event in the window) is an outlier: it keeps its initial pose, so its
+window (PnP failure, too few events in the window) is an outlier: it keeps its initial pose, so its
 refined error is its initial error. A view with no map point in the crop (``view_ok`` False) is
 not refined and not in the statistics; it is counted (``empty_views``) and listed in the CSV.
 With ``localize.edge_align`` the ``pnp_*`` columns hold the errors before the alignment.

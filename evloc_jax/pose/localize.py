@@ -12,8 +12,9 @@ paper): ``passes`` - 1 more rounds, each projecting the map at the estimate and 
 and the edge alignment (``pose.edge_alignment``). ``localize``, ``evloc localize``, ``evloc
 evaluate`` and ``evloc demo`` all go through ``localize_batch``.
 
-A window is localised only when its view has a map point and its event frame has an event; else
-it fails with that reason, like a PnP failure, and keeps the initial pose (the identity). The
+A window is localised only when its view has a map point and its event frame has at least as
+many event pixels as PnP needs matches; else it fails with that reason, like a PnP failure, and
+keeps the initial pose (the identity). The
 corrected camera pose is ``T_world_init @ inv(S)`` for an initial pose ``T_world_init``.
 """
 
@@ -35,7 +36,7 @@ from evloc_jax.pose.pnp import PnPOptions, solve_pnp_batch, stack_results
 
 # a window's outcome, besides "ok"
 NO_MAP = "no map point in view"
-NO_EVENTS = "no event in the window"
+NO_EVENTS = "too few events in the window"
 PNP_FAILED = "PnP failed"
 
 FlowPredictor = Callable[[dict], np.ndarray]
@@ -196,9 +197,12 @@ def localize_batch(predict: FlowPredictor, event_frames, maps, intrinsics, *,
     depth = depth_inputs(maps, eye, intr, h, w, max_depth=max_depth, kernel=kernel,
                          threshold=threshold)
     view = depth[..., 0].reshape(b, -1).any(axis=1)
-    events = frames.reshape(b, -1).any(axis=1)
-    status = ["ok" if a and v and e else "not localised" if not a else NO_MAP if not v else NO_EVENTS
-              for a, v, e in zip(active, view, events)]
+    # a window needs at least as many event pixels as PnP needs matches
+    event_pixels = frames.any(axis=-1).reshape(b, -1).sum(axis=1)
+    events = event_pixels >= options.pnp.min_matches
+    status = ["ok" if a and v and e else "not localised" if not a else NO_MAP if not v
+              else f"{NO_EVENTS} ({n} event pixels)" for a, v, e, n in zip(active, view, events,
+                                                                           event_pixels)]
     todo = np.array([s == "ok" for s in status])
 
     inputs = {**(extra or {}), "events": frames, "intrinsics": intr.astype(np.float32)}
