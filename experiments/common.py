@@ -13,10 +13,13 @@ import sys
 import time
 from pathlib import Path
 
+from evloc_jax.data.synthetic import splits
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "synthetic_small.toml"
-# the held-out scenes of the synthetic benchmark (experiments/synthetic_data.py, seeds 100, 101)
-TEST_SEQUENCES = ("synth_test_0", "synth_test_1")
+# the two scenes of the earlier rounds (seeds 100, 101; settings were chosen looking at them):
+# the ablations and the legacy figures use them with their committed perturbation CSVs
+TEST_SEQUENCES = tuple(s.name for s in splits.scenes("small", "legacy"))
 
 CONFIG_HELP = ("experiment TOML (default: the .toml beside a --ckpt .pth, else "
                "configs/synthetic_small.toml)")
@@ -31,8 +34,20 @@ def experiment_config(ckpt: str | None, config: str | None = None) -> str:
 
 
 def perturbation_csv(sequence: str) -> Path:
-    """The fixed perturbation CSV of a held-out scene, left camera (experiments/perturbations/)."""
+    """The committed perturbation CSV of a legacy scene, left camera (experiments/perturbations/)."""
     return ROOT / "experiments" / "perturbations" / f"{sequence}_left.csv"
+
+
+def scene_data(cfg, name: str, legacy: bool = False):
+    """``cfg``'s data section with scene ``name`` as the test split, left camera: its
+    perturbations drawn from the scene's own seed (a file generated once under ``data.cache_dir``
+    or ``data.root``), or the committed CSV of a legacy scene."""
+    if legacy:
+        return dataclasses.replace(cfg.data, test_sequence=name, test_camera="left",
+                                   test_perturbations=str(perturbation_csv(name)))
+    return dataclasses.replace(cfg.data, test_sequence=name, test_camera="left",
+                               test_perturbations="",
+                               perturbation_seed=splits.scene(name).perturbation_seed)
 
 
 def validation_split(cfg, held_out=TEST_SEQUENCES) -> str:
@@ -45,7 +60,7 @@ def validation_split(cfg, held_out=TEST_SEQUENCES) -> str:
         raise SystemExit("the config has no validation split: set data.val_sequence (a scene of "
                          "its own) or data.val_share; choices are made on validation only")
     tests = {d.test_sequence, *held_out} - {""}
-    if d.val_sequence in tests:
+    if d.val_sequence in tests or splits.is_test_scene(d.val_sequence):
         raise SystemExit(f"data.val_sequence = {d.val_sequence!r} is a test sequence; choose "
                          "on a validation scene (e.g. synth_val_0) or on data.val_share")
     if d.val_sequence:
@@ -88,10 +103,10 @@ def export_half(run: str, cfg, path: Path, config: Path) -> Path:
 
 
 def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overlays: int = 2,
-                       limit: int | None = None):
-    """Each sequence as the test split (with its ``perturbation_csv``, left camera), with
-    ``localize.iters`` iterations: ({sequence: EvalResult}, the records of all of them
-    concatenated, their summary)."""
+                       limit: int | None = None, legacy: bool = True):
+    """Each scene as the test split (``scene_data``: the committed CSV of a legacy scene, else
+    the scene's own seed), left camera, with ``localize.iters`` iterations: ({scene:
+    EvalResult}, the records of all of them concatenated, their summary)."""
     import numpy as np
 
     from evloc_jax.evaluation import evaluate, report
@@ -100,9 +115,7 @@ def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overl
     predict = network_predictor(model, variables, cfg.localize.iters)
     results = {}
     for seq in sequences:
-        data = dataclasses.replace(cfg.data, test_sequence=seq,
-                                   test_perturbations=str(perturbation_csv(seq)))
-        c = dataclasses.replace(cfg, data=data)
+        c = dataclasses.replace(cfg, data=scene_data(cfg, seq, legacy=legacy))
         results[seq] = evaluate(c, predict, split="test",
                                 out_dir=None if out is None else out / seq, overlays=overlays,
                                 progress=False, title=f"{seq} (left)", limit=limit)

@@ -154,3 +154,32 @@ def test_export_half_of_the_shipped_weights_gives_them_back(tmp_path, capsys):
     for k in a:
         assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
     assert any(v.dtype == np.float16 for v in b.values())
+
+
+def test_the_benchmark_evaluates_a_network_once_per_camera(tmp_path, monkeypatch):
+    """The test ledger: the same weights (by hash) on the same camera are refused a second time
+    unless --again; another camera or other weights are new candidates."""
+    import json
+
+    from experiments import synthetic_benchmark as bench
+
+    a, b = tmp_path / "a.pth", tmp_path / "b.pth"
+    a.write_bytes(b"weights a")
+    b.write_bytes(b"weights b")
+    assert bench.weights_hash(a) == bench.weights_hash(a) != bench.weights_hash(b)
+    run = tmp_path / "run" / "checkpoints" / "latest" / "3"
+    run.mkdir(parents=True)
+    (run / "x").write_bytes(b"1")
+    before = bench.weights_hash(tmp_path / "run")
+    (run / "x").write_bytes(b"2")
+    assert bench.weights_hash(tmp_path / "run") != before
+    ledger = tmp_path / "ledger.jsonl"
+    monkeypatch.setattr(bench, "LEDGER", ledger)
+    assert bench.ledger_entries("small", bench.weights_hash(a)) == []
+    ledger.write_text(json.dumps({"camera": "small", "weights_sha256": bench.weights_hash(a)}) + "\n")
+    assert len(bench.ledger_entries("small", bench.weights_hash(a))) == 1
+    assert bench.ledger_entries("large", bench.weights_hash(a)) == []
+    assert bench.ledger_entries("small", bench.weights_hash(b)) == []
+    with pytest.raises(SystemExit, match="already holds"):  # refused before any simulation
+        bench.main(["--data", str(tmp_path / "data"), "--ckpt", str(a)])
+    assert not (tmp_path / "data").exists()

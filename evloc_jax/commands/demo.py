@@ -18,16 +18,18 @@ import argparse
 from pathlib import Path
 
 from evloc_jax.data.synthetic.presets import simulation_config
+from evloc_jax.data.synthetic.splits import scenes
 
 HELP = "simulate a small held-out sequence and localise it with the shipped checkpoint"
 
 # the one place that names the shipped checkpoint: a release-style .pth (one file, so that
 # package-data "assets/*" installs it) with its experiment config beside it (demo_small.toml)
 DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "assets" / "demo_small.pth"
-# simulated camera and flight of the demo: the training data's (SimulationConfig fields)
-DEMO_DURATION = 2.0  # seconds: 40 poses at 20 Hz
+# the demo's scene (data.synthetic.splits: a seed no training, validation or test scene uses), with
+# the camera and flight of the shipped checkpoint's training data; 2 s: 40 poses at 20 Hz
+DEMO = scenes("small", "demo")[0]
 DEMO_MARGIN = 3  # poses skipped at each end (the windows of the first poses are partial)
-DEMO_SEQUENCE = "demo_heldout"
+DEMO_SEQUENCE = DEMO.name
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,13 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="checkpoint (orbax folder or .pth; default: the shipped one)")
     parser.add_argument("--config", default=None, help="experiment TOML (default: the checkpoint's)")
     parser.add_argument("--out", default="evloc_demo", help="output folder (default ./evloc_demo)")
-    parser.add_argument("--seed", type=int, default=2024,
+    parser.add_argument("--seed", type=int, default=DEMO.seed,
                         help="seed of the simulated sequence and its perturbations (held out)")
     parser.add_argument("--width", type=int, default=simulation_config("small").width,
                         help="image width, px (default: the shipped checkpoint's training camera)")
     parser.add_argument("--height", type=int, default=simulation_config("small").height,
                         help="image height, px")
-    parser.add_argument("--duration", type=float, default=DEMO_DURATION,
+    parser.add_argument("--duration", type=float, default=DEMO.duration,
                         help=f"seconds simulated ({simulation_config('small').pose_rate_hz:.0f} poses "
                              "per second)")
     parser.add_argument("--margin", type=int, default=DEMO_MARGIN, help="poses skipped at each end")

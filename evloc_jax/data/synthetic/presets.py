@@ -31,17 +31,22 @@ from collections.abc import Mapping, Sequence
 
 from evloc_jax.data.synthetic.config import SimulationConfig
 
+_SMALL = dict(width=160, height=128, supersample=1, pose_rate_hz=20.0, speed=0.5,
+              min_render_dt_us=1000, max_render_dt_us=10_000, max_log_step=3.0, grayscale=False,
+              texture_contrast=0.0, map_spacing=0.035)
 PRESETS: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
     "default": types.MappingProxyType({}),
-    "small": types.MappingProxyType(dict(
-        width=160, height=128, supersample=1, pose_rate_hz=20.0, speed=0.5, min_render_dt_us=1000,
-        max_render_dt_us=10_000, max_log_step=3.0, grayscale=False, texture_contrast=0.0,
-        map_spacing=0.035)),
+    "small": types.MappingProxyType(_SMALL),
+    # the same field of view at twice the pixels per degree (focal 0.8 * 320 = 256 px)
+    # (width 320 is SimulationConfig's default, so it is not listed)
+    "large": types.MappingProxyType({**{k: v for k, v in _SMALL.items() if k != "width"},
+                                     "height": 256}),
 })
 
 DESCRIPTIONS: Mapping[str, str] = types.MappingProxyType({
     "default": "SimulationConfig's defaults (the fields below)",
     "small": "the camera, flight and scenes the shipped checkpoint was trained on (and the demo's)",
+    "large": "the small preset at 320 x 256 px (focal 256 px): the same view, 2x the pixels per degree",
 })
 
 _TRUE = ("true", "yes", "on", "1")
