@@ -17,7 +17,7 @@ PACKAGE = "evloc_jax"
 ROOT = Path(__file__).resolve().parent
 # lowest first; rooms on one layer do not import each other
 LAYERS = (
-    ("options",),  # plain-value records: imports nothing of the project
+    ("options", "errors"),  # plain-value records and the user-error types: import nothing of the project
     ("geometry", "events"),  # pure jnp
     ("models",),  # flax
     ("data",),

@@ -405,7 +405,7 @@ def test_track_bad_inputs_are_one_line_each_and_write_nothing(flight, tiny_ckpt,
     blocker.write_text("a file")
     rc, text = run_cli(base + ["--sequence", str(root / name), "--out", str(blocker / "out")], capsys)
     line = one_error_line(text)
-    assert rc == 2 and "--out" in line and "is a file, not a folder" in line
+    assert rc == 2 and "--out" in line and "is a file" in line
     assert blocker.read_text() == "a file"
 
     assert not out.exists()  # nothing written by any of them

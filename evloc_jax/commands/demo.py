@@ -18,16 +18,18 @@ import argparse
 from pathlib import Path
 
 from evloc_jax.data.synthetic.presets import simulation_config
+from evloc_jax.data.synthetic.splits import scenes
 
 HELP = "simulate a small held-out sequence and localise it with the shipped checkpoint"
 
 # the one place that names the shipped checkpoint: a release-style .pth (one file, so that
 # package-data "assets/*" installs it) with its experiment config beside it (demo_small.toml)
 DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "assets" / "demo_small.pth"
-# simulated camera and flight of the demo: the training data's (SimulationConfig fields)
-DEMO_DURATION = 2.0  # seconds: 40 poses at 20 Hz
+# the demo's scene (data.synthetic.splits: a seed no training, validation or test scene uses), with
+# the camera and flight of the shipped checkpoint's training data; 2 s: 40 poses at 20 Hz
+DEMO = scenes("small", "demo")[0]
 DEMO_MARGIN = 3  # poses skipped at each end (the windows of the first poses are partial)
-DEMO_SEQUENCE = "demo_heldout"
+DEMO_SEQUENCE = DEMO.name
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,13 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="checkpoint (orbax folder or .pth; default: the shipped one)")
     parser.add_argument("--config", default=None, help="experiment TOML (default: the checkpoint's)")
     parser.add_argument("--out", default="evloc_demo", help="output folder (default ./evloc_demo)")
-    parser.add_argument("--seed", type=int, default=2024,
+    parser.add_argument("--seed", type=int, default=DEMO.seed,
                         help="seed of the simulated sequence and its perturbations (held out)")
     parser.add_argument("--width", type=int, default=simulation_config("small").width,
                         help="image width, px (default: the shipped checkpoint's training camera)")
     parser.add_argument("--height", type=int, default=simulation_config("small").height,
                         help="image height, px")
-    parser.add_argument("--duration", type=float, default=DEMO_DURATION,
+    parser.add_argument("--duration", type=float, default=DEMO.duration,
                         help=f"seconds simulated ({simulation_config('small').pose_rate_hz:.0f} poses "
                              "per second)")
     parser.add_argument("--margin", type=int, default=DEMO_MARGIN, help="poses skipped at each end")
@@ -57,7 +59,7 @@ def check_checkpoint(path) -> Path:
         raise FileNotFoundError(
             f"demo checkpoint {path} does not exist"
             + (" (the shipped checkpoint is missing from this install: reinstall evloc-jax, or "
-               "train one (docs/results.md: `python experiments/synthetic_chain.py` writes it) "
+               "train one (docs/results.md: `python -m experiments.synthetic_chain` writes it) "
                "or pass --ckpt with a run folder or .pth)" if shipped else
                ": pass --ckpt with a training run folder, its checkpoints/ folder or a .pth"))
     return path
@@ -84,9 +86,12 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
     import time
 
+    from evloc_jax.commands.inputs import output_dir
+    from evloc_jax.data.samples import perturbation_path
     from evloc_jax.evaluation import evaluate
+    from evloc_jax.evaluation.report import write_json
     from evloc_jax.pose.localize import network_predictor
-    from evloc_jax.weights import load_model, resolve_config
+    from evloc_jax.weights import load_model_info, resolve_config
 
     start = time.time()
     ckpt = check_checkpoint(args.ckpt)
@@ -95,22 +100,22 @@ def run(args: argparse.Namespace) -> int:
     if crop[0] > args.height or crop[1] > args.width:
         raise ValueError(f"the checkpoint's crop {crop[0]}x{crop[1]} does not fit the simulated "
                          f"{args.height}x{args.width} image: raise --height/--width")
-    out = Path(args.out)
+    out = output_dir(args.out)
     data_dir = out / "data"
     name = simulate(data_dir, args, cfg.data.representation)
-    # the perturbations belong to this simulation: generated afresh from the seed with it
-    csv = data_dir / f"{name}_seed{args.seed}_perturbations.csv"
-    csv.unlink(missing_ok=True)
     data = dataclasses.replace(cfg.data, root=str(data_dir), test_sequence=name, test_camera="left",
-                               test_perturbations=str(csv), perturbation_seed=args.seed,
+                               test_perturbations="", perturbation_seed=args.seed,
                                margin=args.margin, cache_dir="", num_workers=0)
+    # the perturbations belong to this simulation: generated afresh from the seed with it
+    perturbation_path(data).unlink(missing_ok=True)
     cfg = dataclasses.replace(cfg, data=data)
-    model, variables = load_model(ckpt, cfg)
+    model, variables, source = load_model_info(ckpt, cfg)
     iters = cfg.localize.iters
     result = evaluate(cfg, network_predictor(model, variables, iters), out_dir=out,
                       overlays=args.overlays, progress=not args.no_progress,
                       title=f"evloc demo: simulated held-out sequence (seed {args.seed}), {ckpt.name}, "
                             f"{iters} iterations")
+    write_json(result.files["summary"], {**result.summary, "weights": source})
     print(result.table)
     print(f"wrote {result.files['csv']}, {result.files['summary']}, {result.files['errors_plot']} "
           f"and {len(result.files['overlays'])} overlays in {out} ({time.time() - start:.0f} s)")

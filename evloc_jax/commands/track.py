@@ -49,69 +49,64 @@ def _sequence_path(text: str):
     path = Path(text)
     name = path.name[:-len("_data.h5")] if path.name.endswith("_data.h5") else path.name
     if not name:
-        raise ValueError(f"--sequence {text!r}: give DIR/NAME of the files NAME_data.h5, "
+        from evloc_jax.errors import UserError
+
+        raise UserError(f"--sequence {text!r}: give DIR/NAME of the files NAME_data.h5, "
                          "NAME_pose_gt.h5, NAME_global.pcd")
     return path.parent, name
 
 
 def read_pose(path: str):
-    """A camera -> map pose (4, 4) from a .npy / text matrix or the first TUM line of a file."""
-    from pathlib import Path
-
+    """A camera -> map pose (4, 4): a .npy or text 4 x 4 rigid matrix (``commands.inputs``), or
+    a text file whose first pose line is TUM (``[timestamp] tx ty tz qx qy qz qw``)."""
     import numpy as np
 
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"--init {path}: the file does not exist")
-    if p.suffix == ".npy":
-        T = np.asarray(np.load(p), np.float64)
-    else:
-        rows = []
-        for line in p.read_text().splitlines():
-            if line.strip() and not line.strip().startswith("#"):
-                try:
-                    rows.append([float(v) for v in line.replace(",", " ").split()])
-                except ValueError:
-                    raise ValueError(f"--init {path}: not numbers: {line.strip()!r}") from None
-        if rows and len(rows[0]) in (7, 8):
+    from evloc_jax.commands import inputs
+    from evloc_jax.errors import UserError
+
+    p = inputs.input_file(path, "--init")
+    if p.suffix != ".npy":
+        lines = [line for line in p.read_text(errors="replace").splitlines()
+                 if line.strip() and not line.strip().startswith("#")]
+        try:
+            first = [float(v) for v in lines[0].replace(",", " ").split()] if lines else []
+        except ValueError:
+            first = []
+        if len(first) in (7, 8):  # a TUM line
             from evloc_jax.tracking.trajectory import rows_to_poses
 
-            row = rows[0] if len(rows[0]) == 8 else [0.0] + rows[0]
+            row = first if len(first) == 8 else [0.0, *first]
             if not np.all(np.isfinite(row)):
-                raise ValueError(f"--init {path}: the pose holds NaN or inf; give a finite pose")
+                raise UserError(f"--init {path}: the pose holds NaN or inf; give a finite pose")
             return rows_to_poses(np.asarray(row))[1][0]
-        try:
-            T = np.asarray(rows, np.float64)
-        except ValueError:
-            T = np.zeros(0)
-    if T.shape != (4, 4):
-        raise ValueError(f"--init {path}: expected a 4x4 camera -> map matrix or a TUM line "
-                         f"(tx ty tz qx qy qz qw), got shape {T.shape}")
-    return T
+    if p.suffix != ".npy" and "nan" in p.read_text(errors="replace").lower():
+        raise UserError(f"--init {path}: the pose holds NaN; give a finite camera -> map pose")
+    return inputs.rigid_pose(p, "--init")
 
 
 def parse_perturbation(text: str):
     """(6,) tx, ty, tz (m), rx, ry, rz (rad) from 'tx,ty,tz,rx,ry,rz' in metres and degrees."""
     import numpy as np
 
+    from evloc_jax.errors import UserError
+
     try:
         values = [float(v) for v in text.split(",")]
     except ValueError:
         values = []
     if len(values) != 6:
-        raise ValueError(f"--init-perturbation {text!r}: give 6 comma-separated numbers "
-                         "tx,ty,tz,rx,ry,rz (metres, degrees)")
+        raise UserError(f"--init-perturbation {text!r}: give 6 comma-separated numbers "
+                        "tx,ty,tz,rx,ry,rz (metres, degrees)")
     p = np.asarray(values, np.float64)
     if not np.all(np.isfinite(p)):
-        raise ValueError(f"--init-perturbation {text!r} holds NaN or inf: give 6 finite numbers")
+        raise UserError(f"--init-perturbation {text!r} holds NaN or inf: give 6 finite numbers")
     return np.concatenate([p[:3], np.radians(p[3:])])
 
 
 def run(args: argparse.Namespace) -> int:
     import time
 
-    import numpy as np
-
+    from evloc_jax.commands.inputs import output_dir
     from evloc_jax.data.m3ed import M3EDSequence
     from evloc_jax.pose.localize import network_predictor
     from evloc_jax.tracking import report
@@ -119,11 +114,8 @@ def run(args: argparse.Namespace) -> int:
     from evloc_jax.weights import load_model, resolve_config
 
     start = time.time()
-    out = report.check_out_dir(args.out)
+    out = output_dir(args.out)
     T_init = read_pose(args.init) if args.init else None
-    if T_init is not None and not np.all(np.isfinite(T_init)):
-        raise ValueError(f"--init {args.init}: the pose holds NaN or inf; give a finite camera -> "
-                         "map pose")
     perturbation = parse_perturbation(args.init_perturbation) if args.init_perturbation else None
     root, name = _sequence_path(args.sequence)
     cfg = resolve_config(args.ckpt, args.config, args.set)

@@ -32,6 +32,7 @@ from evloc_jax.data.splits import (
     train_perturbation,
     val_share_ids,
 )
+from evloc_jax.errors import MissingInputError
 from evloc_jax.geometry.depth import MAX_DEPTH, OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows
 
 SPLITS = ("train", "val", "test")
@@ -145,10 +146,20 @@ def event_frames(windows, representation: str, height: int, width: int, *,
 
     Every window is padded to the bucket of the largest one (times relative to its own window
     start ``t_start``), the batch is padded to ``chunk`` windows with empty ones (so one
-    compilation serves every chunk of a bucket), and the representation is jax.vmap-ed over it."""
+    compilation serves every chunk of a bucket), and the representation is jax.vmap-ed over it.
+    Each window passes the event gate on the host first (``events.checks.check_events``;
+    BadDataError): the jitted representation cannot check its inputs."""
+    from evloc_jax.errors import BadDataError
+    from evloc_jax.events.checks import EventError, check_events
     from evloc_jax.events.windows import bucket_size, pad_events
 
     windows = list(windows)
+    for k, w in enumerate(windows):
+        try:
+            check_events(w.x, w.y, w.t, w.p, height, width, name=f"event window {k} "
+                         f"({w.t_start}, {w.t_end}] us")
+        except EventError as err:
+            raise BadDataError(str(err)) from None
     b = len(windows)
     chunk = max(b, chunk or b)
     size = bucket_size(max(len(w.t) for w in windows))
@@ -230,6 +241,12 @@ class SampleSource:
             self.ids = train_ids(counts, list(cfg.train_cameras), cfg.margin, cfg.val_share)
         elif split == "test":
             s = cfg.test_sequence
+            if cfg.test_perturbations and not Path(cfg.test_perturbations).is_file():
+                raise MissingInputError(
+                    f"data.test_perturbations = {cfg.test_perturbations!r} does not exist; a named "
+                    "file is only read (a typo must not make new perturbations): fix the path, or "
+                    "set data.test_perturbations = '' to generate one from "
+                    "data.perturbation_seed under data.cache_dir (or data.root)")
             self.ids = make_test_ids(s, counts[s], cfg.test_camera, cfg.margin)
             self.perturbations = load_test_perturbations(
                 perturbation_path(cfg), len(self.ids), seed=cfg.perturbation_seed, **box)
@@ -277,14 +294,17 @@ class SampleSource:
                 img = cv2.resize(img, (calib.width, calib.height), interpolation=cv2.INTER_AREA)
             frame, empty = (img.astype(np.float32) / 255.0)[..., None], False
         elif frame_path is not None and frame_path.exists():
-            frame = cache.load(frame_path)
+            from evloc_jax.events.registry import get_representation
+
+            frame = cache.load_frame(frame_path, (calib.height, calib.width,
+                                                  get_representation(rep).channels))
             empty = not frame.any()
         else:
             window = seq.event_window(sid.index, sid.camera)
             n_events = len(window.t)
             frame, empty = event_frame(window, rep, calib.height, calib.width)
         if map_path is not None and map_path.exists():
-            points = cache.load(map_path).astype(np.float32)
+            points = cache.load_points(map_path).astype(np.float32)
         else:
             points = seq.local_map(sid.index, sid.camera)
         return frame, points, calib.intrinsics, n_events, empty

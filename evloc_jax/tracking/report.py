@@ -8,12 +8,11 @@ after the whole flight was tracked, so a failed run leaves none of them half-wri
   trajectory.png, errors.png      the top view on the map and the errors over time (``plots``)
   overlays/overlay_NNNNN.png      events under the map's edges at the predicted, the estimated
                                   and the true pose (``evaluation.plots.overlay``)
-``check_out_dir`` tells before any work whether the folder can be written.
+``evloc track`` checks the folder before any work (``commands.inputs.output_dir``).
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -22,22 +21,6 @@ from evloc_jax.tracking import metrics
 
 RPE_SECONDS = 1.0  # the RPE's delta: 1 s, as a number of frames of the flight's pose rate
 CONVERGE_SECONDS = 1.0  # the start: the first second of the flight
-
-
-def check_out_dir(out) -> Path:
-    """The output folder, or ValueError naming it when it cannot be made or written (an existing
-    file on its path, a read-only folder). Creates nothing."""
-    out = Path(out)
-    probe = out
-    while not probe.exists():
-        if probe.parent == probe:
-            break
-        probe = probe.parent
-    if probe.exists() and not probe.is_dir():
-        raise ValueError(f"--out {out}: {probe} is a file, not a folder; choose another output folder")
-    if probe.exists() and not os.access(probe, os.W_OK | os.X_OK):
-        raise ValueError(f"--out {out}: {probe} is not writable; choose another output folder")
-    return out
 
 
 def _stats(values) -> dict:

@@ -38,6 +38,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from evloc_jax.errors import UserError
 from evloc_jax.tracking import gate as gating
 from evloc_jax.tracking import motion
 
@@ -85,7 +86,7 @@ def window_indices(sequence, window_us: int, *, t_start_s: float | None = None,
     ts = np.asarray(sequence.ts, np.int64)
     name = getattr(sequence, "name", "the sequence")
     if len(ts) == 0:
-        raise ValueError(f"sequence {name!r} has no pose")
+        raise UserError(f"sequence {name!r} has no pose")
     rel = (ts - ts[0]) / 1e6
     keep = ts - int(window_us) >= ts[0]
     if t_start_s is not None:
@@ -95,11 +96,11 @@ def window_indices(sequence, window_us: int, *, t_start_s: float | None = None,
     idx = np.flatnonzero(keep)
     if max_frames is not None:
         if max_frames < 1:
-            raise ValueError(f"max_frames = {max_frames}: give at least 1 window")
+            raise UserError(f"max_frames = {max_frames}: give at least 1 window")
         idx = idx[:int(max_frames)]
     if len(idx) == 0:
         span = (ts[-1] - ts[0]) / 1e3
-        raise ValueError(
+        raise UserError(
             f"sequence {name!r}: no whole {window_us / 1e3:g} ms event window to track (its poses "
             f"span {span:g} ms" + (f", the selection [{t_start_s}, {t_end_s}] s" if
                                    t_start_s is not None or t_end_s is not None else "")
@@ -130,7 +131,7 @@ class EventFrames:
         from evloc_jax.geometry.camera import crop as crop_intrinsics
 
         if data.representation == "grayscale":
-            raise ValueError("data.representation = 'grayscale': the tracker follows event windows; "
+            raise UserError("data.representation = 'grayscale': the tracker follows event windows; "
                              "use an event representation")
         self.sequence, self.camera, self.data = sequence, camera, data
         calib = sequence.calib(camera)
@@ -142,11 +143,11 @@ class EventFrames:
         self.drop = [(int(a), int(b)) for a, b in drop_us]
         for a, b in self.drop:
             if not b > a:
-                raise ValueError(f"drop interval ({a}, {b}) us must end after it starts")
+                raise UserError(f"drop interval ({a}, {b}) us must end after it starts")
 
     def __call__(self, t_end_us: int):
-        from evloc_jax.data.m3ed import EventWindow
         from evloc_jax.data.samples import event_frame
+        from evloc_jax.data.types import EventWindow
 
         w = self.sequence.events_between(t_end_us - self.data.window_us, t_end_us, self.camera)
         if self.drop:
@@ -185,15 +186,15 @@ def initial_pose(sequence, camera: str, index: int, *, T_init=None, init_perturb
     from evloc_jax.geometry.se3 import check_se3, params_to_transform
 
     if T_init is not None and init_perturbation is not None:
-        raise ValueError("give the initial pose (--init) or a perturbation of the ground truth "
+        raise UserError("give the initial pose (--init) or a perturbation of the ground truth "
                          "(--init-perturbation), not both")
     if T_init is not None:
         T = np.asarray(T_init, np.float64)
         if T.shape != (4, 4):
-            raise ValueError(f"the initial pose (--init) must be a 4 x 4 camera -> map matrix, got "
+            raise UserError(f"the initial pose (--init) must be a 4 x 4 camera -> map matrix, got "
                              f"shape {T.shape}")
         if not np.all(np.isfinite(T)):
-            raise ValueError("the initial pose (--init) holds NaN or inf; give a finite camera -> "
+            raise UserError("the initial pose (--init) holds NaN or inf; give a finite camera -> "
                              "map pose")
         check_se3(T, "the initial pose (--init)", atol=1e-3)
         return T
@@ -202,10 +203,10 @@ def initial_pose(sequence, camera: str, index: int, *, T_init=None, init_perturb
         return T_true
     p = np.asarray(init_perturbation, np.float64).reshape(-1)
     if p.shape != (6,):
-        raise ValueError(f"the initial perturbation (--init-perturbation) needs 6 values tx,ty,tz,"
+        raise UserError(f"the initial perturbation (--init-perturbation) needs 6 values tx,ty,tz,"
                          f"rx,ry,rz, got {p.size}")
     if not np.all(np.isfinite(p)):
-        raise ValueError(f"the initial perturbation (--init-perturbation) holds NaN or inf: "
+        raise UserError(f"the initial perturbation (--init-perturbation) holds NaN or inf: "
                          f"{p.tolist()}; give 6 finite numbers")
     S = np.asarray(params_to_transform(p.astype(np.float32)), np.float64)
     S[:3, 3] = p[:3]
@@ -263,7 +264,7 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
     first = in_view(local_map(T0), frames.intrinsics, h, w, 0.0)
     if len(first) == 0:
         lo, hi = local_map.bounds()
-        raise ValueError(
+        raise UserError(
             f"the initial pose sees no map point (camera at {np.round(T0[:3, 3], 2).tolist()} m in "
             f"the map, whose points span {np.round(lo, 1).tolist()} .. {np.round(hi, 1).tolist()} m): "
             "give a camera -> map pose inside the map, looking at it (--init), or a smaller "

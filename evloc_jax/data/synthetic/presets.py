@@ -5,7 +5,7 @@
 in ``SimulationConfig``, and a preset lists only what differs from it.
 
 ``"small"``: the camera and flight of the shipped small checkpoint's training data
-(``experiments/synthetic_data.py``) and of the demo's held-out sequence, which must match: the
+(``python -m experiments.synthetic_data``) and of the demo's held-out sequence, which must match: the
 network only knows this focal length, resolution, event density and pose rate.
 160 x 128 px (focal ``0.8 * 160`` = 128 px, the default ``focal_ratio``), 20 poses/s (100 ms
 windows overlapping by half), 0.5 m/s flight, one sample per pixel, renders at least 1 ms apart
@@ -16,7 +16,7 @@ meet or occlude, which is what a network that sees only depth can match (face te
 contrast 0.3, data version 2 in docs/results.md, add events that no depth edge explains); LiDAR
 map points every 3.5 cm (``map_spacing``), about 1.5 px apart at 3 m, so the depth input and the
 supervised target flow cover ~4x the pixels of the 7 cm default (docs/results.md).
-Focal 256 px (``focal_ratio`` 1.6, ``experiments/synthetic_data.py --focal-ratio``) was tried: a
+Focal 256 px (``focal_ratio`` 1.6, ``python -m experiments.synthetic_data --focal-ratio``) was tried: a
 pixel of flow error costs half the angle, but from scratch the network learned far slower
 (docs/results.md), so the shipped camera stays at 128 px.
 """
@@ -31,17 +31,22 @@ from collections.abc import Mapping, Sequence
 
 from evloc_jax.data.synthetic.config import SimulationConfig
 
+_SMALL = dict(width=160, height=128, supersample=1, pose_rate_hz=20.0, speed=0.5,
+              min_render_dt_us=1000, max_render_dt_us=10_000, max_log_step=3.0, grayscale=False,
+              texture_contrast=0.0, map_spacing=0.035)
 PRESETS: Mapping[str, Mapping[str, object]] = types.MappingProxyType({
     "default": types.MappingProxyType({}),
-    "small": types.MappingProxyType(dict(
-        width=160, height=128, supersample=1, pose_rate_hz=20.0, speed=0.5, min_render_dt_us=1000,
-        max_render_dt_us=10_000, max_log_step=3.0, grayscale=False, texture_contrast=0.0,
-        map_spacing=0.035)),
+    "small": types.MappingProxyType(_SMALL),
+    # the same field of view at twice the pixels per degree (focal 0.8 * 320 = 256 px)
+    # (width 320 is SimulationConfig's default, so it is not listed)
+    "large": types.MappingProxyType({**{k: v for k, v in _SMALL.items() if k != "width"},
+                                     "height": 256}),
 })
 
 DESCRIPTIONS: Mapping[str, str] = types.MappingProxyType({
     "default": "SimulationConfig's defaults (the fields below)",
     "small": "the camera, flight and scenes the shipped checkpoint was trained on (and the demo's)",
+    "large": "the small preset at 320 x 256 px (focal 256 px): the same view, 2x the pixels per degree",
 })
 
 _TRUE = ("true", "yes", "on", "1")
