@@ -193,8 +193,9 @@ def test_gate_decisions_on_constructed_cases():
                       search_jump_m=1.0, search_jump_deg=10.0)
     good = dict(status="ok", inliers=500, residual_px=1.0, jump_m=0.05, jump_deg=0.5)
     assert gate(cfg, **good, searching=False) == (True, "accepted", "")
-    d = gate(cfg, **{**good, "status": "no event in the window"}, searching=False)
-    assert not d.accepted and d.kind == "not localised: no event in the window"
+    d = gate(cfg, **{**good, "status": "too few events in the window (0 event pixels)"},
+             searching=False)
+    assert not d.accepted and d.kind == "not localised: too few events in the window"
     assert gate(cfg, **{**good, "status": "PnP failed (3 matches, 0 inliers)"},
                 searching=True).kind == "not localised: PnP failed"
     assert gate(cfg, **{**good, "inliers": 99}, searching=False).kind == "inliers"
@@ -266,6 +267,8 @@ def flight_config(**track):
 
 def test_oracle_flight_is_lost_in_a_gap_and_recovers(flight):
     from evloc_jax.data.m3ed import M3EDSequence
+    from evloc_jax.pose.localize import NO_EVENTS
+    from evloc_jax.tracking.report import summarize as result_summary
     from evloc_jax.tracking.tracker import ground_truth, track
 
     root, name = flight
@@ -281,7 +284,8 @@ def test_oracle_flight_is_lost_in_a_gap_and_recovers(flight):
     t = result.times_s
     assert t[0] == pytest.approx(0.1) and len(t) == 31  # every window from the first whole one
     empty = (t > 0.6 + 1e-6) & (t <= 1.0 + 1e-6)
-    assert set(f["status"][empty]) == {"no event in the window"}  # flagged, not fatal
+    assert all(str(x).startswith(NO_EVENTS) for x in f["status"][empty])  # flagged, not fatal
+    assert result_summary(result)["windows_without_events"] == int(empty.sum())
     assert not f["accepted"][empty].any() and f["accepted"][~empty].all()
     # lost after 3 windows without an accepted estimate, found again by the first window after
     assert len(result.losses) == 1

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evloc_jax.pose.localize import NO_EVENTS, NO_MAP
 from evloc_jax.tracking import metrics
 
 RPE_SECONDS = 1.0  # the RPE's delta: 1 s, as a number of frames of the flight's pose rate
@@ -53,8 +54,8 @@ def summarize(result) -> dict:
         "seconds": float(result.seconds), "frames_per_second": float(n / max(result.seconds, 1e-9)),
         "accepted": int(accepted.sum()), "rejected": int((~accepted).sum()),
         "rejected_by_reason": dict(sorted(reasons.items())),
-        "windows_without_events": int(np.sum(status == "no event in the window")),
-        "windows_without_map": int(np.sum(status == "no map point in view")),
+        "windows_without_events": int(sum(str(x).startswith(NO_EVENTS) for x in status)),
+        "windows_without_map": int(sum(str(x).startswith(NO_MAP) for x in status)),
         "searched": int(np.sum(np.asarray(f["state"]) == "search")),
         "losses": [dict(x) for x in result.losses],
         "lost_at_end": bool(np.asarray(f["lost"], bool)[-1]),
