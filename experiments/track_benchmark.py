@@ -172,11 +172,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default="track,per_frame,dropped,fast",
                    help="parts of the test run: track, per_frame, dropped, fast")
     p.add_argument("--flights", default=None, help="comma-separated flight names (default: all)")
+    p.add_argument("--combine", default=None, metavar="DIR,DIR",
+                   help="only merge the results.json of earlier runs (parts or flights run apart) "
+                        "into --out and print the table")
     a = p.parse_args(argv)
     parts = set(a.only.split(","))
     unknown_parts = parts - {"track", "per_frame", "dropped", "fast"}
     if unknown_parts:
         p.error(f"--only: unknown part(s) {sorted(unknown_parts)}; choose from track, per_frame, dropped, fast")
+
+    from evloc_jax.data.files import write_text
+
+    if a.combine:
+        merged: dict = {"flights": {}, "seconds": 0.0, "combined_from": a.combine.split(",")}
+        for folder in a.combine.split(","):
+            part = json.loads((Path(folder) / "results.json").read_text())
+            merged.setdefault("config", part["config"])
+            merged["seconds"] += part["seconds"]
+            for name, entry in part["flights"].items():
+                merged["flights"].setdefault(name, {}).update(entry)
+        merged["flights"] = dict(sorted(merged["flights"].items()))
+        table = make_table(merged, False)
+        print(table)
+        write_text(Path(a.out) / "results.json", json.dumps(merged, indent=1) + "\n")
+        write_text(Path(a.out) / "results.md", table + "\n")
+        return 0
 
     from evloc_jax.data.m3ed import M3EDSequence
     from evloc_jax.pose.localize import network_predictor
@@ -251,9 +271,6 @@ def main(argv: list[str] | None = None) -> int:
     results["seconds"] = time.time() - start
     table = make_table(results, a.validation)
     print(table)
-    out.mkdir(parents=True, exist_ok=True)
-    from evloc_jax.data.files import write_text
-
     write_text(out / ("validation.json" if a.validation else "results.json"),
                json.dumps(results, indent=1) + "\n")
     write_text(out / ("validation.md" if a.validation else "results.md"), table + "\n")

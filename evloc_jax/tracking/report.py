@@ -71,8 +71,8 @@ def summarize(result) -> dict:
         out["errors"] = {
             "t_cm": _stats(t), "r_deg": _stats(r),
             "after_first_second": {"t_cm": _stats(t[~start]), "r_deg": _stats(r[~start])},
-            "initial": {"t_cm": float(t[0] if not accepted[0] else f["pred_t_err_cm"][0]),
-                        "r_deg": float(r[0] if not accepted[0] else f["pred_r_err_deg"][0])},
+            # the first window's prediction is the initial pose
+            "initial": {"t_cm": float(f["pred_t_err_cm"][0]), "r_deg": float(f["pred_r_err_deg"][0])},
             # the second half of the first second: how far the start has converged
             "converging": {"t_cm": _stats(t[late]), "r_deg": _stats(r[late]),
                            "window_s": [CONVERGE_SECONDS / 2, CONVERGE_SECONDS]},
