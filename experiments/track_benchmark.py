@@ -172,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default="track,per_frame,dropped,fast",
                    help="parts of the test run: track, per_frame, dropped, fast")
     p.add_argument("--flights", default=None, help="comma-separated flight names (default: all)")
+    p.add_argument("--simulate-only", action="store_true",
+                   help="only simulate the flights into --data (validation, test, 2x speed)")
     p.add_argument("--combine", default=None, metavar="DIR,DIR",
                    help="only merge the results.json of earlier runs (parts or flights run apart) "
                         "into --out and print the table")
@@ -204,6 +206,11 @@ def main(argv: list[str] | None = None) -> int:
 
     start = time.time()
     data, out = Path(a.data), Path(a.out)
+    if a.simulate_only:
+        for group in (VALIDATION, TEST):
+            simulate(Path(a.data), group)
+        simulate(Path(a.data), TEST, fast=True)
+        return 0
     flights = VALIDATION if a.validation else TEST
     if a.flights:
         unknown = [f for f in a.flights.split(",") if f not in flights]
