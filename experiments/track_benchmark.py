@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-# simulator seeds: none is used by the shipped checkpoint's data (module docstring)
+# simulator seeds: none is used by the shipped checkpoint's data (module docstring); the large
+# camera's training scenes of data.synthetic.splits (seeds 5000..5299) share them (docs/tracking.md)
 VALIDATION = {"track_val_0": 5000, "track_val_1": 5001}
 TEST = {"track_test_0": 5100, "track_test_1": 5101, "track_test_2": 5102, "track_test_3": 5103}
 SECONDS = 10.0  # each simulated flight
