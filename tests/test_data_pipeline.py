@@ -76,3 +76,52 @@ def test_pad_and_mask_last_batch():
                                   np.arange(11))
     with pytest.raises(ValueError, match="fewer than one batch"):
         Loader(_source(2), 4)
+
+
+def test_process_shares_split_each_batch_disjointly_and_resume():
+    """Two processes' shares of a global batch of 4: disjoint, in process order exactly the batch
+    of one process (samples and their noise), seeded, no sample twice in an epoch, and a state
+    that any share (or one process) resumes from."""
+    n, steps = 13, 7  # 3 batches per epoch: runs into the second and third epochs
+    one = _take(Loader(_source(n), 4, seed=3), steps)
+    shares = [_take(Loader(_source(n), 4, seed=3, process_index=i, process_count=2), steps)
+              for i in (0, 1)]
+    for k, batch in enumerate(one):
+        a, b = shares[0][k], shares[1][k]
+        assert len(a["index"]) == len(b["index"]) == 2
+        assert not set(a["index"].tolist()) & set(b["index"].tolist())
+        for key in batch:  # the union, in process order, is the one-process batch
+            np.testing.assert_array_equal(np.concatenate([a[key], b[key]]), batch[key])
+    epoch0 = np.concatenate([s[k]["index"] for k in range(3) for s in shares])
+    assert len(set(epoch0.tolist())) == 12  # no sample twice in an epoch
+    again = _take(Loader(_source(n), 4, seed=3, process_index=1, process_count=2), steps)
+    assert _same(again, shares[1])  # deterministic
+    other = _take(Loader(_source(n), 4, seed=4, process_index=1, process_count=2), steps)
+    assert not _same(other, shares[1])
+
+    first = Loader(_source(n), 4, seed=3, process_index=1, process_count=2)
+    _take(first, 4)
+    state = json.loads(json.dumps(first.state()))
+    ref = Loader(_source(n), 4, seed=3)
+    _take(ref, 4)
+    assert state == ref.state()  # the same position on every process (and for one process)
+    for i in (0, 1):
+        resumed = Loader(_source(n), 4, seed=3, process_index=i, process_count=2)
+        resumed.restore(state)
+        assert _same(_take(resumed, steps - 4), shares[i][4:])
+    single = Loader(_source(n), 4, seed=3)
+    single.restore(state)
+    assert _same(_take(single, steps - 4), one[4:])
+
+
+def test_process_share_settings_are_checked():
+    with pytest.raises(ValueError, match="does not split over 2 processes; make data.batch_size a "
+                                         "multiple of 2"):
+        Loader(_source(), 3, process_index=0, process_count=2)
+    with pytest.raises(ValueError, match="process_index 2 of process_count 2"):
+        Loader(_source(), 4, process_index=2, process_count=2)
+    lo = Loader(_source(11), 4, shuffle=False, drop_remainder=False, process_index=1,
+                process_count=2)
+    last = list(lo.epoch_batches())[-1]  # indices 8..11 padded: this share is 10, (11 -> 0)
+    np.testing.assert_array_equal(last["index"], [10, 0])
+    np.testing.assert_array_equal(last["batch_valid"], [True, False])

@@ -11,6 +11,12 @@
 - State: ``loader.state()`` is a JSON-able dict ``{"epoch", "position", "seed", "num_samples",
   "batch_size"}``; ``loader.restore(state)`` continues with exactly the batches that would have
   come next.
+- Processes of a multi-process run (``process_index``, ``process_count``): ``batch_size`` is the
+  global batch; every process reads only its share of each batch, the contiguous slice
+  ``[i * b, (i + 1) * b)`` (``b = batch_size / process_count``) of the batch's global indices, from
+  the same seeded order. The shares are disjoint, their union in process order is the batch of
+  one process, and the state (a position in the global order) is the same on every process, so
+  it resumes a run with any number of processes.
 
 A source is any object with ``__len__()`` and ``get(index, rng) -> dict[str, np.ndarray]`` (every
 sample with the same keys and shapes). Processes need a picklable source.
@@ -98,14 +104,23 @@ class Loader:
       num_workers: 0 reads in this thread; >0 uses a pool of that size.
       worker: "thread" or "process" (spawned processes; the source is pickled once per worker).
       prefetch: batches read ahead.
+      process_index, process_count: this process's share of every batch (module docstring);
+        ``batch_size`` must divide by ``process_count``.
     """
 
     def __init__(self, source: Source, batch_size: int, *, seed: int = 0, shuffle: bool = True,
                  drop_remainder: bool = True, num_workers: int = 0, worker: str = "thread",
-                 prefetch: int = 2):
+                 prefetch: int = 2, process_index: int = 0, process_count: int = 1):
         n = len(source)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if process_count < 1 or not 0 <= process_index < process_count:
+            raise ValueError(f"process_index {process_index} of process_count {process_count}: "
+                             "give 0 <= process_index < process_count")
+        if batch_size % process_count:
+            raise ValueError(f"the batch of {batch_size} samples does not split over "
+                             f"{process_count} processes; make data.batch_size a multiple of "
+                             f"{process_count}")
         if n == 0 or (drop_remainder and n < batch_size):
             raise ValueError(f"the source has {n} samples, fewer than one batch of {batch_size}; "
                              f"lower batch_size or set drop_remainder=False")
@@ -115,6 +130,8 @@ class Loader:
         self.shuffle, self.drop_remainder = bool(shuffle), bool(drop_remainder)
         self.num_workers, self.worker, self.prefetch = int(num_workers), worker, max(int(prefetch), 1)
         self.num_samples = n
+        self.process_index, self.process_count = int(process_index), int(process_count)
+        self.local_batch_size = self.batch_size // self.process_count
         self.epoch, self.position = 0, 0
         self._pool = None
         self._pending: deque = deque()  # (epoch, position, futures)
@@ -131,6 +148,18 @@ class Loader:
         idx = np.arange(position * self.batch_size, (position + 1) * self.batch_size)
         valid = idx < self.num_samples
         return order[idx % self.num_samples], valid
+
+    @property
+    def process_share(self) -> tuple[int, int]:
+        """(process_index, process_count): whose share of each batch this loader reads."""
+        return self.process_index, self.process_count
+
+    def local_indices(self, epoch: int, position: int) -> tuple[np.ndarray, np.ndarray]:
+        """This process's (b,) sample indices and valid flags of batch ``position`` of ``epoch``:
+        the slice ``[i * b, (i + 1) * b)`` of :meth:`batch_indices`."""
+        idx, valid = self.batch_indices(epoch, position)
+        lo = self.process_index * self.local_batch_size
+        return idx[lo:lo + self.local_batch_size], valid[lo:lo + self.local_batch_size]
 
     # -- state ------------------------------------------------------------------------------
     def state(self) -> dict:
@@ -159,7 +188,7 @@ class Loader:
         return self._pool
 
     def _submit(self, epoch: int, position: int):
-        idx, valid = self.batch_indices(epoch, position)
+        idx, valid = self.local_indices(epoch, position)
         pool = self._executor()
         src = self.source if self.worker == "thread" or pool is None else None
         if pool is None:
@@ -185,8 +214,9 @@ class Loader:
         return self
 
     def __next__(self) -> dict[str, np.ndarray]:
-        """The next batch: the source's keys stacked to (B, ...), plus ``index`` (B,) int64 and
-        ``batch_valid`` (B,) bool. Batches run on across epochs; see :meth:`epoch_batches`."""
+        """The next batch (this process's share: B / process_count samples): the source's keys
+        stacked to (b, ...), plus ``index`` (b,) int64 and ``batch_valid`` (b,) bool. Batches run
+        on across epochs; see :meth:`epoch_batches`."""
         e, p = self.epoch, self.position
         ahead = self.prefetch if self.num_workers > 0 else 1  # inline: nothing to overlap
         while len(self._pending) < ahead:
