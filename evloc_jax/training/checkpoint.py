@@ -20,6 +20,12 @@ What cannot strand a run (docs/training.md, "Resume"):
   names and shapes (orbax's metadata) before their values: a checkpoint of another model is
   refused with the differences named, never mistaken for a damaged one;
 - a full disk during a save is one ``WriteError`` line, with the half-written step removed.
+
+Several processes (``jax.distributed``): one process writes and reads, alone (the training loop
+uses process 0, ``parallel.on_primary``, and sends what it read to the others). Its orbax
+checkpointers then sync with no other process, and a state replicated over the processes' devices
+is saved from its host copy (numpy arrays: the same values, read back like any step), so every
+rule above holds unchanged. With one process nothing of this applies.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 from evloc_jax.errors import ConfigMismatchError, MissingInputError, WriteError, is_disk_full
@@ -97,6 +104,44 @@ class _Damaged(Exception):
     """A step that cannot be read (corrupt or missing files)."""
 
 
+def _alone():
+    """Orbax options for a save or read by this process alone when there are several (None with
+    one process: orbax's defaults)."""
+    if jax.process_count() == 1:
+        return None
+    me = jax.process_index()
+    return ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
+
+
+def _composite_checkpointer() -> ocp.Checkpointer:
+    """Orbax's checkpointer of a step folder (``state`` and ``extra`` items)."""
+    mp = _alone()
+    if mp is None:
+        return ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    handler = ocp.CompositeCheckpointHandler(
+        state=ocp.StandardCheckpointHandler(multiprocessing_options=mp),
+        extra=ocp.JsonCheckpointHandler(multiprocessing_options=mp),
+        composite_options=ocp.CompositeOptions(multiprocessing_options=mp))
+    return ocp.Checkpointer(handler, multiprocessing_options=mp)
+
+
+def _host_copy(tree):
+    """With several processes, the state's arrays as this process's numpy copies (orbax saves
+    no array from one process that spans another's devices); with one, ``tree`` itself."""
+    if jax.process_count() == 1:
+        return tree
+
+    def copy(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            if not x.is_fully_replicated:
+                raise ValueError(f"a checkpoint array of shape {x.shape} is split over the "
+                                 f"processes ({x.sharding}); only a replicated state is saved")
+            x = x.addressable_data(0)
+        return np.asarray(x)
+
+    return jax.tree.map(copy, tree)
+
+
 def _steps(folder: Path) -> list[int]:
     """Numbered step folders of ``folder``, newest first (temporary ones are not listed)."""
     if not folder.is_dir():
@@ -124,7 +169,10 @@ def _describe(leaf) -> str:
 def read_extra(step_dir: Path) -> dict:
     """The JSON ``extra`` item of a step folder (``_Damaged`` when it cannot be read)."""
     try:
-        extra = ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(Path(step_dir).absolute() / "extra")
+        mp = _alone()
+        reader = ocp.Checkpointer(ocp.JsonCheckpointHandler()) if mp is None else ocp.Checkpointer(
+            ocp.JsonCheckpointHandler(multiprocessing_options=mp), multiprocessing_options=mp)
+        extra = reader.restore(Path(step_dir).absolute() / "extra")
     except Exception as err:  # noqa: BLE001 - any read failure: a damaged step
         raise _Damaged(f"its extra item cannot be read: {type(err).__name__}: {err}") from None
     if not isinstance(extra, dict):
@@ -137,7 +185,10 @@ def _check_arrays(step_dir: Path, template) -> None:
     ``template``: ``_Damaged`` when the metadata is unreadable, ArchitectureMismatchError when it
     differs."""
     try:
-        meta = ocp.StandardCheckpointer().metadata(Path(step_dir).absolute() / "state")
+        mp = _alone()
+        reader = ocp.StandardCheckpointer() if mp is None else \
+            ocp.StandardCheckpointer(multiprocessing_options=mp)
+        meta = reader.metadata(Path(step_dir).absolute() / "state")
         meta = getattr(meta, "item_metadata", meta)
         saved = {_leaf_name(p): leaf for p, leaf in jax.tree_util.tree_flatten_with_path(meta)[0]}
     except Exception as err:  # noqa: BLE001
@@ -249,10 +300,10 @@ class Checkpointer:
         except OSError as err:
             raise WriteError(f"cannot write checkpoints in {folder}: {err.strerror or err}",
                              err.errno) from None
-        args = ocp.args.Composite(state=ocp.args.StandardSave(state.to_dict()),
+        args = ocp.args.Composite(state=ocp.args.StandardSave(_host_copy(state.to_dict())),
                                   extra=ocp.args.JsonSave(extra))
         try:
-            ocp.Checkpointer(ocp.CompositeCheckpointHandler()).save(final.absolute(), args=args)
+            _composite_checkpointer().save(final.absolute(), args=args)
         except BaseException as err:
             self._remove_partial(final)
             if isinstance(err, Exception) and (is_disk_full(err) or isinstance(err, OSError)):
@@ -313,7 +364,7 @@ class Checkpointer:
         _check_arrays(step_dir, template)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
         try:
-            restored = ocp.Checkpointer(ocp.CompositeCheckpointHandler()).restore(
+            restored = _composite_checkpointer().restore(
                 step_dir.absolute(), args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
             tree = _same_structure(template, restored.state, step_dir)
         except ArchitectureMismatchError:
@@ -503,7 +554,7 @@ def load_weights_info(path: str | os.PathLike, params, batch_stats, *, allow_fre
         for step in _steps(folder):
             step_dir = folder / str(step)
             try:
-                restored = ocp.Checkpointer(ocp.CompositeCheckpointHandler()).restore(
+                restored = _composite_checkpointer().restore(
                     step_dir.absolute(), args=ocp.args.Composite(state=ocp.args.StandardRestore()))
                 got = restored.state
                 got_params, got_stats = got["params"], got.get("batch_stats")

@@ -22,6 +22,14 @@ from step 0.
 
 A non-finite loss stops the run with ``TrainingDiverged`` naming the step; the state is not
 updated by that step and the last good checkpoint stays the newest.
+
+Several processes (``jax.distributed``; docs/training.md, "Several processes"): every process
+calls this with its own share of each batch (``train_iter.process_share`` must be this process's,
+e.g. ``Loader(..., process_index=, process_count=)``; an iterator without one is refused) and
+``val_iter`` likewise. Process 0 alone reads and writes the run folder (the checks, the
+checkpoints, ``metrics.jsonl``, ``config.json``) and shows the progress bar and the ``log`` line;
+the starting state and what it read are sent to the others, and an error there stops every
+process. With one process the loop is the single-process one, step for step.
 """
 
 from __future__ import annotations
@@ -153,18 +161,27 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
 
     say = log or _logger.info
     workdir = Path(workdir)
-    if resume:
-        check_resumable(config, workdir)
-    elif workdir.is_dir() and _run_exists(workdir):
-        ckpt = Checkpointer(workdir / "checkpoints", clean=False)
-        held = f"checkpoints (step {ckpt.latest_step()})" if ckpt.latest_step() is not None \
-            else "a run"
-        raise UserError(f"{workdir} already holds {held}; resume it (--resume) or choose another "
-                        "workdir")
-    try:
-        workdir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise MissingInputError(f"cannot create the run folder {workdir}: {err.strerror}") from None
+    primary = parallel.is_primary()
+    parallel.check_share(train_iter, "train_iter")
+
+    def check():
+        """Refuse a run folder that cannot be used, before anything is written; create it.
+        Files are read and written by process 0 alone (``parallel.on_primary``)."""
+        if resume:
+            check_resumable(config, workdir)
+        elif workdir.is_dir() and _run_exists(workdir):
+            held_by = Checkpointer(workdir / "checkpoints", clean=False)
+            held = f"checkpoints (step {held_by.latest_step()})" \
+                if held_by.latest_step() is not None else "a run"
+            raise UserError(f"{workdir} already holds {held}; resume it (--resume) or choose "
+                            "another workdir")
+        try:
+            workdir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise MissingInputError(f"cannot create the run folder {workdir}: "
+                                    f"{err.strerror}") from None
+
+    parallel.on_primary(check)
     if steps_per_epoch is None:
         steps_per_epoch = getattr(train_iter, "steps_per_epoch", None)
     if steps_per_epoch is None:
@@ -181,45 +198,76 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
     mesh = parallel.make_mesh()
     state = create_train_state(model, config, keys["init"], steps_per_epoch=steps_per_epoch,
                                train_rng=keys["train"])
-    ckpt = Checkpointer(workdir / "checkpoints", keep=config.train.keep)
-    best_epe = math.inf
+    ckpt = None
     log_path = workdir / "metrics.jsonl"
-    point = ckpt.resume(state, config=config) if resume else None
-    if point is not None:
-        state, extra, best_epe = point.state, point.extra, point.best_epe
-        if extra.get("data_state") is not None and hasattr(train_iter, "restore"):
-            train_iter.restore(extra["data_state"])
-        elif not hasattr(train_iter, "restore"):
-            for _ in range(int(state.step)):
-                next(train_iter)
-        say(f"resuming {workdir} from {point.path} (step {point.step})")
-    else:
+
+    def start():
+        """The starting point (process 0): the state, kept here, and what every process needs."""
+        nonlocal ckpt, state
+        ckpt = Checkpointer(workdir / "checkpoints", keep=config.train.keep)
+        best, data = math.inf, None
+        point = ckpt.resume(state, config=config) if resume else None
+        if point is not None:
+            state, best = point.state, point.best_epe
+            data = point.extra.get("data_state")
+            say(f"resuming {workdir} from {point.path} (step {point.step})")
+        else:
+            if resume:
+                warnings.warn(f"{workdir}: no complete checkpoint to resume from; starting again "
+                              "from step 0", CheckpointFallbackWarning, stacklevel=4)
+                say(f"resuming {workdir} from step 0 (no complete checkpoint)")
+            if config.train.init_from:
+                params, batch_stats = load_weights(config.train.init_from, state.params,
+                                                   state.batch_stats)
+                state = state.replace(params=params, batch_stats=batch_stats)
         if resume:
-            warnings.warn(f"{workdir}: no complete checkpoint to resume from; starting again from "
-                          "step 0", CheckpointFallbackWarning, stacklevel=2)
-            say(f"resuming {workdir} from step 0 (no complete checkpoint)")
-        if config.train.init_from:
-            params, batch_stats = load_weights(config.train.init_from, state.params,
-                                               state.batch_stats)
-            state = state.replace(params=params, batch_stats=batch_stats)
-    if resume:
-        _truncate_log(log_path, int(jax.device_get(state.step)))
-    files.write_json(workdir / "config.json", to_plain(config), indent=2, sort_keys=True)
+            _truncate_log(log_path, int(jax.device_get(state.step)))
+        files.write_json(workdir / "config.json", to_plain(config), indent=2, sort_keys=True)
+        return {"best_epe": None if math.isinf(best) else best, "data_state": data,
+                "resumed": point is not None, "last_saved": ckpt.latest_step()}
+
+    begin = parallel.on_primary(start)
+    state = parallel.broadcast_tree(state)  # process 0's starting state on every process
+    best_epe = math.inf if begin["best_epe"] is None else float(begin["best_epe"])
+    if begin["resumed"]:
+        if begin["data_state"] is not None and hasattr(train_iter, "restore"):
+            train_iter.restore(begin["data_state"])
+        elif not hasattr(train_iter, "restore"):
+            for _ in range(int(jax.device_get(state.step))):
+                next(train_iter)
 
     state = parallel.replicate(state, mesh)
     train_step, eval_step = _compiled_steps(model, config, mesh)
     lr_fn = learning_rate_schedule(config.train, steps_per_epoch)
     data_state = (lambda: train_iter.state()) if hasattr(train_iter, "state") else (lambda: None)
-    last_saved = ckpt.latest_step()
+    last_saved = begin["last_saved"]
 
     def save(step):
         nonlocal last_saved
-        ckpt.save(state, config=config, data_state=data_state(), epoch=step // steps_per_epoch,
-                  best_epe=None if math.isinf(best_epe) else best_epe)
+
+        def write():
+            ckpt.save(state, config=config, data_state=data_state(), epoch=step // steps_per_epoch,
+                      best_epe=None if math.isinf(best_epe) else best_epe)
+
+        parallel.on_primary(write)
         last_saved = step
 
+    def record_validation(step, val):
+        """Log a validation and keep the best step (process 0); returns the best EPE so far."""
+        _log(log_path, {"step": step, "split": "val", **val})
+        best = best_epe
+        if val["epe"] < best:
+            best = val["epe"]
+            # best first: a kill between the two saves leaves best/<step>, which resume
+            # reads like a latest step (the latest one would otherwise know a best EPE
+            # whose weights were never written)
+            ckpt.save_best(state, best, config=config, data_state=data_state(),
+                           epoch=step // steps_per_epoch, best_epe=best)
+        return best
+
     step = int(jax.device_get(state.step))
-    bar = tqdm(total=stop, initial=step, disable=not progress, desc="train", unit="step")
+    bar = tqdm(total=stop, initial=step, disable=not (progress and primary), desc="train",
+               unit="step")
     window = []
     try:
         while step < stop:
@@ -228,13 +276,15 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
             state, metrics = train_step(state, batch)
             m = _to_host(metrics)
             step += 1
-            if not m.pop("finite"):
-                _log(log_path, {"step": step, "split": "train", "lr": lr, **m})
+            if not m.pop("finite"):  # the same on every process (replicated metrics)
+                if primary:
+                    _log(log_path, {"step": step, "split": "train", "lr": lr, **m})
                 raise TrainingDiverged(step, last_saved)
             window.append(m)
             if step % config.train.log_every == 0 or step == stop:
                 mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
-                _log(log_path, {"step": step, "split": "train", "lr": lr, **mean})
+                if primary:
+                    _log(log_path, {"step": step, "split": "train", "lr": lr, **mean})
                 bar.set_postfix(loss=f"{mean['loss']:.3f}", epe=f"{mean['epe']:.2f}")
                 window = []
             bar.update(1)
@@ -243,14 +293,7 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
                 (step // steps_per_epoch) % config.train.val_every == 0
             if validate:
                 val = evaluate(eval_step, state, val_iter, mesh)
-                _log(log_path, {"step": step, "split": "val", **val})
-                if val["epe"] < best_epe:
-                    best_epe = val["epe"]
-                    # best first: a kill between the two saves leaves best/<step>, which resume
-                    # reads like a latest step (the latest one would otherwise know a best EPE
-                    # whose weights were never written)
-                    ckpt.save_best(state, best_epe, config=config, data_state=data_state(),
-                                   epoch=step // steps_per_epoch, best_epe=best_epe)
+                best_epe = float(parallel.on_primary(lambda: record_validation(step, val)))
             if epoch_end or step == stop:
                 save(step)
     finally:
