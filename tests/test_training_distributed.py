@@ -156,7 +156,7 @@ def test_two_processes_train_like_one_and_resume(tmp_path):
         assert f"MESH the mesh gives process {i} the batch rows" in first[i]
     used = f"{tmp_path / 'full'} already holds checkpoints (step 6)"
     assert f"USED UserError {used}" in first[0]
-    assert f"USED PrimaryProcessUserError process 0 stopped the run: UserError: {used}" in first[1]
+    assert f"USED PrimaryProcessUserError process 0 stopped the run: {used}" in first[1]
 
     step, one = arrays(tmp_path / "single-0.npz")
     _, full = arrays(tmp_path / "full-0.npz")

@@ -201,8 +201,9 @@ def on_primary(fn):
         try:
             result = fn()
         except Exception as err:
-            broadcast_json({"error": f"{type(err).__name__}: {err}",
-                            "user": isinstance(err, UserError)})
+            user = isinstance(err, UserError)
+            broadcast_json({"error": str(err) if user else f"{type(err).__name__}: {err}",
+                            "user": user})
             raise
         return broadcast_json({"result": result})["result"]
     payload = broadcast_json(None)
