@@ -80,11 +80,11 @@ WORKER = textwrap.dedent("""
             parallel.shard_batch({"depth": np.zeros((2, 4, 4, 1), np.float32)}, mesh)
         except ValueError as err:
             print("MESH", err, flush=True)
-        run("split", max_steps=%(K)d)
+        run("split", max_steps=K)
     if phase == "resume":
         run("split", resume=True)
     print("DONE", pid, flush=True)
-""" % {"K": K})
+""").replace("max_steps=K", f"max_steps={K}")
 
 
 def free_port() -> int:
@@ -93,9 +93,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def launch(phase: str, out: Path, processes: int, timeout: float = 240.0) -> list[str]:
-    """Run the worker in ``processes`` processes (2: one jax.distributed run); their outputs.
-    Every process is killed when one fails or the time runs out."""
+def spawn(tag: str, out: Path, processes: int, argv: list[str], *, stop_on_failure: bool,
+          timeout: float = 240.0) -> list[tuple[int, str]]:
+    """``python argv`` in ``processes`` processes (2: one jax.distributed run on 127.0.0.1):
+    (exit status, output) of each. Every process still running is killed when the time runs out
+    (or, with ``stop_on_failure``, when one fails)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]))
     for key in ("XLA_FLAGS", "JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
@@ -106,14 +108,14 @@ def launch(phase: str, out: Path, processes: int, timeout: float = 240.0) -> lis
     procs, logs = [], []
     try:
         for i in range(processes):
-            log = open(out / f"{phase}-{i}.log", "w+")  # noqa: SIM115 - closed below
+            log = open(out / f"{tag}-{i}.log", "w+")  # noqa: SIM115 - closed below
             logs.append(log)
-            procs.append(subprocess.Popen(
-                [sys.executable, "-c", WORKER, phase, str(out)], cwd=ROOT, stdout=log,
-                stderr=subprocess.STDOUT, env=dict(env, JAX_PROCESS_ID=str(i))))
+            procs.append(subprocess.Popen([sys.executable, *argv], cwd=ROOT, stdout=log,
+                                          stderr=subprocess.STDOUT,
+                                          env=dict(env, JAX_PROCESS_ID=str(i))))
         deadline = time.monotonic() + timeout
-        while any(p.poll() is None for p in procs):
-            if any(p.returncode not in (None, 0) for p in procs) or time.monotonic() > deadline:
+        while any(p.poll() is None for p in procs) and time.monotonic() < deadline:
+            if stop_on_failure and any(p.returncode not in (None, 0) for p in procs):
                 break
             time.sleep(0.2)
     finally:
@@ -126,9 +128,15 @@ def launch(phase: str, out: Path, processes: int, timeout: float = 240.0) -> lis
             log.seek(0)
             texts.append(log.read())
             log.close()
-    for i, (p, text) in enumerate(zip(procs, texts)):
-        assert p.returncode == 0, f"{phase}: process {i} exited {p.returncode}:\n{text[-4000:]}"
-    return texts
+    return [(p.returncode, text) for p, text in zip(procs, texts)]
+
+
+def launch(phase: str, out: Path, processes: int) -> list[str]:
+    """The worker's ``phase`` in ``processes`` processes, which must all succeed; their outputs."""
+    runs = spawn(phase, out, processes, ["-c", WORKER, phase, str(out)], stop_on_failure=True)
+    for i, (rc, text) in enumerate(runs):
+        assert rc == 0, f"{phase}: process {i} exited {rc}:\n{text[-4000:]}"
+    return [text for _, text in runs]
 
 
 def arrays(path: Path) -> tuple[int, list[np.ndarray]]:
@@ -148,7 +156,7 @@ def layout(folder: Path) -> list[str]:
 
 @pytest.mark.slow
 def test_two_processes_train_like_one_and_resume(tmp_path):
-    single = launch("single", tmp_path, 1)
+    launch("single", tmp_path, 1)
     first = launch("first", tmp_path, 2)
     for i in (0, 1):
         assert "REFUSED train_iter reads every sample of each batch, but this is process " \
@@ -175,8 +183,10 @@ def test_two_processes_train_like_one_and_resume(tmp_path):
     for a, b in zip(ref, got):
         assert b["loss" if a["split"] == "train" else "epe"] == pytest.approx(
             a["loss" if a["split"] == "train" else "epe"], rel=1e-4, abs=1e-5)
-        if a["split"] == "val":
-            assert b["valid"] == a["valid"]  # the padded validation samples count nowhere
+        # the same supervised pixels: each sample once per batch (a share read twice would
+        # leave the means as they are but double this count), the padding of the last
+        # validation batch nowhere
+        assert b["valid"] == a["valid"]
     assert ref[0]["loss"] != ref[N - 1]["loss"]  # it trained
     # the same run folder as one process writes (steps kept, best step, their items)
     assert layout(tmp_path / "full") == layout(tmp_path / "single")
@@ -193,3 +203,37 @@ def test_two_processes_train_like_one_and_resume(tmp_path):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
     assert lines(tmp_path / "split" / "metrics.jsonl") == got
+
+
+@pytest.mark.slow
+def test_evloc_train_under_two_processes_stops_each_with_one_line(tmp_path):
+    """``evloc train`` started twice with JAX_COORDINATOR_ADDRESS/JAX_NUM_PROCESSES/JAX_PROCESS_ID:
+    a batch that does not split over the processes, and a run folder already used, stop both
+    processes with status 2 and one error line each (the second one found by process 0)."""
+    from evloc_jax.data.synthetic import simulate_sequence
+    from evloc_jax.data.synthetic.config import SimulationConfig
+
+    sim = SimulationConfig(width=96, height=64, duration=0.8, right_camera=False, grayscale=True)
+    for i in (0, 1):
+        simulate_sequence(tmp_path / "data", f"synthetic_{i}", sim, seed=i)
+    used = tmp_path / "run"
+    used.mkdir()
+    (used / "config.json").write_text("{}")
+    cli = ["-m", "evloc_jax", "train", "--config", str(ROOT / "configs" / "synthetic_tiny.toml"),
+           "--set", f'data.root="{tmp_path / "data"}"', "--set", "data.margin=1",
+           "--set", "data.representation=grayscale", "--workdir", str(used), "--no-progress"]
+
+    odd = spawn("odd", tmp_path, 2, cli + ["--set", "data.batch_size=3"], stop_on_failure=False)
+    for rc, text in odd:
+        assert rc == 2, text[-3000:]
+        assert "evloc train: error: the batch of 3 samples does not split over 2 processes; " \
+               "make data.batch_size a multiple of 2" in text, text[-3000:]
+
+    (rc0, text0), (rc1, text1) = spawn("used", tmp_path, 2, cli, stop_on_failure=False)
+    line = f"{used} already holds a run; resume it (--resume) or choose another workdir"
+    assert rc0 == 2 and f"evloc train: error: {line}" in text0, text0[-3000:]
+    assert rc1 == 2 and f"evloc train: error: process 0 stopped the run: {line}" in text1, \
+        text1[-3000:]
+    assert [x for x in text0.splitlines() + text1.splitlines() if "evloc train" in x] == \
+        [f"evloc train: error: {line}", f"evloc train: error: process 0 stopped the run: {line}"]
+    assert (used / "config.json").read_text() == "{}"  # nothing written

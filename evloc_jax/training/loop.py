@@ -293,7 +293,8 @@ def train_and_evaluate(config, workdir, *, model, train_iter, val_iter=None, res
                 (step // steps_per_epoch) % config.train.val_every == 0
             if validate:
                 val = evaluate(eval_step, state, val_iter, mesh)
-                best_epe = float(parallel.on_primary(lambda: record_validation(step, val)))
+                best_epe = float(parallel.on_primary(functools.partial(record_validation, step,
+                                                                        val)))
             if epoch_end or step == stop:
                 save(step)
     finally:
