@@ -76,12 +76,19 @@ def test_batch_that_does_not_split_is_refused():
                JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]))
     code = textwrap.dedent("""
         import numpy as np
+        from evloc_jax.data.pipeline import ArrayDataset, Loader
         from evloc_jax.training import parallel
         try:
             parallel.shard_batch({"depth": np.zeros((3, 4, 4, 1))}, parallel.make_mesh())
         except ValueError as err:
             print("REFUSED", err)
+        try:  # before any step: the loader's batch against this process's devices
+            parallel.check_share(Loader(ArrayDataset({"x": np.zeros((8, 1))}), 3))
+        except ValueError as err:
+            print("EARLY", err)
     """)
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=120)
     assert "REFUSED" in proc.stdout and "multiple of 2" in proc.stdout, proc.stdout + proc.stderr
+    assert "EARLY train_iter: 3 samples per batch do not split over the 2 devices of this " \
+           "process; make data.batch_size a multiple of 2" in proc.stdout, proc.stdout

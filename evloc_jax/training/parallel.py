@@ -69,17 +69,23 @@ def is_primary() -> bool:
 
 def check_share(iterator, name: str = "train_iter") -> None:
     """Refuse an input iterator that does not read this process's share of each batch: one that
-    declares another ``process_share`` (index, count), or, with several processes, none."""
+    declares another ``process_share`` (index, count), or, with several processes, none; and a
+    share (``local_batch_size``) that does not split over this process's devices."""
     share = getattr(iterator, "process_share", None)
     index, count = process_share()
-    if share is None and count == 1:
-        return
-    if share is None or tuple(share) != (index, count):
-        got = "reads every sample of each batch" if share is None else \
-            f"reads the share of process {share[0]} of {share[1]}"
-        raise ValueError(f"{name} {got}, but this is process {index} of {count}: give it this "
-                         f"process's share (data.pipeline.Loader(..., process_index={index}, "
-                         f"process_count={count}))")
+    if share is not None or count > 1:
+        if share is None or tuple(share) != (index, count):
+            got = "reads every sample of each batch" if share is None else \
+                f"reads the share of process {share[0]} of {share[1]}"
+            raise ValueError(f"{name} {got}, but this is process {index} of {count}: give it "
+                             f"this process's share (data.pipeline.Loader(..., "
+                             f"process_index={index}, process_count={count}))")
+    local_b, devices = getattr(iterator, "local_batch_size", None), jax.local_device_count()
+    if local_b is not None and local_b % devices:
+        where = f"{local_b} samples per batch" if count == 1 else \
+            f"its share of {local_b} samples per batch on process {index}"
+        raise ValueError(f"{name}: {where} do not split over the {devices} devices of this "
+                         f"process; make data.batch_size a multiple of {devices * count}")
 
 
 def make_mesh(devices=None) -> Mesh:
