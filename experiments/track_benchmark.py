@@ -33,10 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-# simulator seeds: none is used by the shipped checkpoint's data (module docstring); the large
-# camera's training scenes of data.synthetic.splits (seeds 5000..5299) share them (docs/tracking.md)
-VALIDATION = {"track_val_0": 5000, "track_val_1": 5001}
-TEST = {"track_test_0": 5100, "track_test_1": 5101, "track_test_2": 5102, "track_test_3": 5103}
+from evloc_jax.data.synthetic import splits
+
+# the flights and their simulator seeds: data.synthetic.splits (disjoint from every other scene)
+VALIDATION = {s.name: s.seed for s in splits.scenes("small", "track_val")}
+TEST = {s.name: s.seed for s in splits.scenes("small", "track_test")}
 SECONDS = 10.0  # each simulated flight
 VALIDATION_SECONDS = 6.0  # the validation runs track the first 6 s of each validation flight
 FAST_SPEED = 1.0  # m/s: twice the small preset's 0.5 m/s

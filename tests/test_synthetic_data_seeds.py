@@ -26,7 +26,7 @@ def test_groups_and_fields_reach_the_simulator_and_bad_ones_fail(tmp_path, monke
     assert name == "synth_val_0" and seed == 60 and cfg.map_spacing == 0.05 and cfg.width == 160
     seen.clear()
     assert sd.main(["--out", str(tmp_path), "--camera", "large", "--only", "test"]) == 0
-    assert len(seen) == 24 and seen[0][1].width == 320 and seen[0][2] == 6000
+    assert len(seen) == 24 and seen[0][1].width == 320 and seen[0][2] == 9000
     with pytest.raises(SystemExit) as exc:
         sd.main(["--out", str(tmp_path), "--only", "vall"])
     assert exc.value.code == 2 and "unknown group(s) vall" in capsys.readouterr().err

@@ -13,7 +13,8 @@ from evloc_jax.evaluation import statistics
 
 def test_the_splits_are_disjoint_and_large_enough():
     splits.check_disjoint()
-    seeds = [s.seed for s in splits.all_scenes() if s.name.split("_")[1] != "biased"]
+    seeds = [s.seed for s in splits.all_scenes()
+             if s.name.split("_")[1] != "biased" and not s.name.endswith("_fast")]
     assert len(seeds) == len(set(seeds))
     for camera in ("small", "large"):
         assert len(splits.scenes(camera, "val")) >= 4 and len(splits.scenes(camera, "test")) >= 20
@@ -21,8 +22,9 @@ def test_the_splits_are_disjoint_and_large_enough():
         others = {s.seed for c in splits.SCENES for g, group in splits.SCENES[c].items()
                   for s in group if not (c == camera and g == "test")}
         assert not tests & others
+        assert not tests & others
     # every evaluated scene draws its perturbations from its own seed: no two share them
-    evaluated = [s for c in splits.SCENES for g in ("val", "test", "legacy")
+    evaluated = [s for c in splits.SCENES for g in ("val", "test", "legacy", "track_val", "track_test")
                  for s in splits.SCENES[c].get(g, [])]
     assert len({s.perturbation_seed for s in evaluated}) == len(evaluated)
     assert splits.split_of("small_test_3") == ("small", "test") and splits.is_test_scene("large_test_0")

@@ -68,16 +68,25 @@ SCENES: dict[str, dict[str, list[Scene]]] = {
         "test": _many("small_test", range(4000, 4024), 3.0, False, "small"),
         "legacy": _many("synth_test", range(100, 102), 3.0, False, "small"),
         "demo": [Scene("demo_heldout", 2024, 2.0, False, "small")],
+        # whole flights for the tracker (experiments.track_benchmark): every [track] setting is
+        # chosen on track_val, track_test is held out; the 2x faster variants fly the same rooms
+        "track_val": _many("track_val", range(5000, 5002), 10.0, False, "small"),
+        "track_test": _many("track_test", range(5100, 5104), 10.0, False, "small"),
+        "track_test_fast": [Scene(f"track_test_{k}_fast", 5100 + k, 5.0, False, "small",
+                                  (("speed", 1.0),)) for k in range(4)],
     },
     "large": {
-        "train": _many("large_train", range(5000, 5300), 2.0, True, "large"),
-        "val": _many("large_val", range(5900, 5904), 3.0, False, "large"),
-        "test": _many("large_test", range(6000, 6024), 3.0, False, "large"),
+        "train": _many("large_train", range(8000, 8300), 2.0, True, "large"),
+        "val": _many("large_val", range(8900, 8904), 3.0, False, "large"),
+        "test": _many("large_test", range(9000, 9024), 3.0, False, "large"),
     },
 }
-SPLITS = ("train", "biased", "val", "test", "legacy", "demo")
-# scenes that may share a seed: the biased-label copies of two training scenes
-SHARED_SEEDS = {("synth_biased_0", "synth_train_0"), ("synth_biased_1", "synth_train_1")}
+SPLITS = ("train", "biased", "val", "test", "legacy", "demo", "track_val", "track_test",
+          "track_test_fast")
+# scenes that may share a seed: the biased-label copies of two training scenes, and the faster
+# flights through the tracker's test rooms
+SHARED_SEEDS = ({("synth_biased_0", "synth_train_0"), ("synth_biased_1", "synth_train_1")}
+                | {(f"track_test_{k}_fast", f"track_test_{k}") for k in range(4)})
 
 
 def scenes(camera: str, split: str) -> list[Scene]:
@@ -112,9 +121,9 @@ def split_of(name: str) -> tuple[str, str]:
 
 
 def is_test_scene(name: str) -> bool:
-    """True for a scene of a "test" split, which no choice may look at."""
+    """True for a scene of a test split ("test", "track_test", ...), which no choice may look at."""
     try:
-        return split_of(name)[1] == "test"
+        return "test" in split_of(name)[1]
     except ValueError:
         return False
 
