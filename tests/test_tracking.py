@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 
 import numpy as np
 import pytest
@@ -151,8 +152,13 @@ def test_ate_and_rpe_against_a_numpy_reference():
 
 
 def test_metrics_match_evo_on_the_same_tum_files(tmp_path):
-    evo_metrics = pytest.importorskip("evo.core.metrics",
-                                      reason="evo is not installed (pip install -e '.[evo]')")
+    try:
+        from evo.core import metrics as evo_metrics
+    except ImportError:  # part of the dev extra: CI always has it, so there it is a failure
+        reason = "evo is not installed (pip install -e '.[dev]')"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(reason)
+        pytest.skip(reason)
     from evo.core import sync
     from evo.core.units import Unit
     from evo.tools import file_interface
