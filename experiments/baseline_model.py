@@ -4,22 +4,21 @@ A frozen copy of evloc_jax.models (layers, encoders, corr, update, upsample, raf
 lookup, GRU, encoder and memory changes described in docs/models.md ("Speed"), so the benchmark
 can measure the old and new implementations side by side in one process, and the tests can check
 that the new one gives the old one's values and gradients. ``BaselineRAFT(config)`` has exactly
-the parameter tree of ``EventDepthRAFT(config)``; the OAM and the confidence head are the
-package's own (unchanged by that work). Not used by the package.
+the parameter tree of ``EventDepthRAFT(config)``; the OAM is the package's own (unchanged by
+that work). Not used by the package.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jax import lax
 
-from evloc_jax.models.confidence import ConfidenceHead
 from evloc_jax.models.config import RAFTConfig
 from evloc_jax.models.oam import OffsetHead, warp_features
 from evloc_jax.models.raft import RAFTOutput
@@ -418,7 +417,7 @@ class BaselineRAFT(nn.Module):
                              f"{h} x {w}: set RAFTConfig.image_size to the input size")
 
     @nn.compact
-    def __call__(self, depth: jax.Array, events: jax.Array, *, iters: Optional[int] = None,
+    def __call__(self, depth: jax.Array, events: jax.Array, *, iters: int | None = None,
                  train: bool = False) -> RAFTOutput:
         cfg = self.config
         iters = cfg.iters if iters is None else int(iters)
@@ -448,15 +447,11 @@ class BaselineRAFT(nn.Module):
             hidden_dim=cfg.hidden_dim, corr_radius=cfg.corr_radius, name="update_block")(
             (coords0, net), pyramid, inp, coords0)
 
-        confidence = None
-        if cfg.confidence:
-            corr = lookup(pyramid, coords1, cfg.corr_radius)
-            confidence = ConfidenceHead(name="confidence_head")(net, corr, coords1 - coords0)
 
         aux = None
         if cfg.oam:
             warped = warp_features(fmap1, flow_low, cfg.oam_warp)
             aux = OffsetHead(cfg.oam_dropout, name="offset_head")(warped, fmap2, train)
-        return RAFTOutput(flow_up=flow_up, flow_low=flow_low[-1], aux=aux, confidence=confidence)
+        return RAFTOutput(flow_up=flow_up, flow_low=flow_low[-1], aux=aux)
 
 

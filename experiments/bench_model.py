@@ -1,10 +1,10 @@
 """Speed and memory of EventDepthRAFT against its baseline: one table, both side by side.
 
-    python experiments/bench_model.py                         # every case, baseline and new
-    python experiments/bench_model.py --cases fwd-256x320,train-256x320-b2 --rounds 5
-    python experiments/bench_model.py --impls new --cases train-600x960-b2
-    python experiments/bench_model.py --remat                 # RAFTConfig(remat=True) everywhere
-    python experiments/bench_model.py --list                  # the cases
+    python -m experiments.bench_model                         # every case, baseline and new
+    python -m experiments.bench_model --cases fwd-256x320,train-256x320-b2 --rounds 5
+    python -m experiments.bench_model --impls new --cases train-600x960-b2
+    python -m experiments.bench_model --remat                 # RAFTConfig(remat=True) everywhere
+    python -m experiments.bench_model --list                  # the cases
 
 Implementations (``--impls``): ``new`` is ``evloc_jax.models.EventDepthRAFT``; ``baseline`` is
 ``experiments/baseline_model.py``, a frozen copy of the network before the speed work (docs/
@@ -15,7 +15,7 @@ training step of ``evloc_jax.training.steps`` (sequence loss, gamma 0.8, global-
 AdamW, batch-norm statistics, the state donated), at 256 x 320 and 600 x 960 with the release's
 network (6,308,704 parameters), and at the synthetic configs' crops and networks
 (configs/synthetic_small.toml, evloc_jax/assets/demo_small.toml: batch 4, ``train.iters`` /
-``eval.iters``). Inputs are random (the time does not depend on the values).
+``localize.iters``). Inputs are random (the time does not depend on the values).
 
 Per case and implementation: compile time (``lower().compile()``); the median step time over
 ``--rounds`` rounds that alternate between the implementations (after one warm-up call each), so
@@ -30,7 +30,6 @@ Ratios are baseline / new (> 1: new is faster / leaner).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import statistics
@@ -40,10 +39,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
 
-SYNTHETIC = {"synthetic_small": ROOT / "configs" / "synthetic_small.toml",
+SYNTHETIC = {"synthetic_small": ROOT / "evloc_jax" / "configs" / "synthetic_small.toml",
              "demo_small": ROOT / "evloc_jax" / "assets" / "demo_small.toml"}
 
 # name -> (kind, network, (H, W) or None for the config's crop, batch, iterations or None)
@@ -62,22 +59,23 @@ IMPLS = ("baseline", "new")
 
 
 def experiment_config(case: str, remat: bool = False):
-    """(evloc_jax.config.Config, RAFTConfig, kind, (H, W), batch, iters) of a case."""
-    from evloc_jax.config import Config, load_config, model_config
+    """(evloc_jax.config.Config, kind, (H, W), batch, iters) of a case; the network is
+    ``cfg.model``."""
+    from evloc_jax.config import config_from_dict, config_to_dict, load_config
 
     kind, network, size, batch, iters = CASES[case]
     if network == "release":
-        cfg = Config()
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, crop=size, batch_size=batch),
-                                  train=dataclasses.replace(cfg.train, iters=iters))
+        raw = {"data": {"crop": list(size)}, "train": {"iters": iters}}
     else:
-        cfg = load_config(SYNTHETIC[network])
-        size = tuple(cfg.data.crop)
-        iters = cfg.train.iters if kind == "train" else cfg.eval.iters
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, batch_size=batch))
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, remat=remat),
-                              eval=dataclasses.replace(cfg.eval, iters=iters))
-    return cfg, model_config(cfg), kind, tuple(size), batch, iters
+        raw = config_to_dict(load_config(SYNTHETIC[network]))
+        size = tuple(raw["data"]["crop"])
+        iters = raw["train"]["iters"] if kind == "train" else raw["localize"]["iters"]
+        for derived in ("event_channels", "image_size", "iters"):
+            raw["model"].pop(derived, None)
+    raw["data"]["batch_size"] = batch
+    raw.setdefault("model", {})["remat"] = remat
+    cfg = config_from_dict(raw, f"<bench case {case}>")
+    return cfg, kind, tuple(size), batch, iters
 
 
 def make_model(impl: str, raft_cfg):
@@ -86,7 +84,7 @@ def make_model(impl: str, raft_cfg):
 
         return EventDepthRAFT(raft_cfg)
     if impl == "baseline":
-        from baseline_model import BaselineRAFT
+        from experiments.baseline_model import BaselineRAFT
 
         return BaselineRAFT(raft_cfg)
     raise ValueError(f"implementation {impl!r}; use one of {IMPLS}")
@@ -114,8 +112,8 @@ class Case:
         from evloc_jax.models import EventDepthRAFT, init_variables
 
         self.case, self.impl = case, impl
-        self.cfg, self.raft_cfg, self.kind, self.size, self.batch, self.iters = \
-            experiment_config(case, remat)
+        self.cfg, self.kind, self.size, self.batch, self.iters = experiment_config(case, remat)
+        self.raft_cfg = self.cfg.model
         self.model = make_model(impl, self.raft_cfg)
         if variables is None:
             variables = init_variables(EventDepthRAFT(self.raft_cfg), jax.random.PRNGKey(0))
@@ -126,8 +124,8 @@ class Case:
             self.fn = jax.jit(lambda v, d, e: model.apply(v, d, e, iters=iters).flow_up[-1])
             self.args = [variables, data["depth"], data["events"]]
         else:
-            from evloc_jax.training.state import TrainState
             from evloc_jax.training.optim import make_optimizer
+            from evloc_jax.training.state import TrainState
             from evloc_jax.training.steps import train_step_fn
 
             tx = make_optimizer(self.cfg.train, steps_per_epoch=1000)
@@ -185,10 +183,11 @@ def child(case: str, impl: str, remat: bool, max_gb: float) -> dict:
 
 
 def measure_memory(case, impl, remat, max_gb) -> dict:
-    cmd = [sys.executable, __file__, "--child", case, impl, "--max-gb", str(max_gb)]
+    cmd = [sys.executable, "-m", "experiments.bench_model", "--child", case, impl,
+           "--max-gb", str(max_gb)]
     if remat:
         cmd.append("--remat")
-    res = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+    res = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ), cwd=ROOT)
     if res.returncode != 0:
         return {"case": case, "impl": impl, "error": (res.stderr or res.stdout)[-400:]}
     return json.loads(res.stdout.strip().splitlines()[-1])

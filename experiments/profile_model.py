@@ -1,10 +1,10 @@
 """Where the time and memory of a forward or training step go (docs/models.md, "Speed").
 
-    python experiments/profile_model.py --case train-256x320-b2 --impl new
-    python experiments/profile_model.py --case fwd-256x320 --impl baseline --runs 2
-    python experiments/profile_model.py --case train-synthetic_small --residuals
+    python -m experiments.profile_model --case train-256x320-b2 --impl new
+    python -m experiments.profile_model --case fwd-256x320 --impl baseline --runs 2
+    python -m experiments.profile_model --case train-synthetic_small --residuals
 
-The cases are experiments/bench_model.py's. Time: the step runs ``--runs`` times under
+The cases are experiments.bench_model's. Time: the step runs ``--runs`` times under
 ``jax.profiler.trace`` with XLA:CPU's per-operation trace events on; every event is attributed to
 the HLO instruction it executes, and that instruction to a part of the network by the JAX name
 stack in its metadata (flax module paths: fnet_lidar/..., update_block/gru/...; named scopes:
@@ -27,13 +27,11 @@ import gzip
 import json
 import os
 import re
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
 
 PARTS = (  # (part, name-stack fragments), first match wins
     ("optimizer", ("optimizer",)),
@@ -165,7 +163,7 @@ def residuals(case) -> dict:
 
 
 def main(argv=None) -> int:
-    from bench_model import CASES, Case
+    from experiments.bench_model import CASES, Case
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--case", default="train-256x320-b2", choices=list(CASES))

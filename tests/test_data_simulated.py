@@ -1,4 +1,4 @@
-"""The readers and samples on a sequence written by the synthetic helper's simulator."""
+"""The readers and samples on a sequence written by the simulator (``data.synthetic``)."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
+from conftest import data_config
 from evloc_jax.data.m3ed import M3EDSequence
 from evloc_jax.data.pcd import read_pcd
 
@@ -14,8 +15,7 @@ pytestmark = pytest.mark.slow  # the simulation takes ~10-25 s on the shared CPU
 
 @pytest.fixture(scope="module")
 def sim_root(tmp_path_factory):
-    sim = pytest.importorskip("evloc_jax.data.synthetic.simulate",
-                              reason="the synthetic helper's simulator is not merged yet")
+    from evloc_jax.data import synthetic as sim
     from evloc_jax.data.synthetic.config import SimulationConfig
 
     root = tmp_path_factory.mktemp("sim")
@@ -55,13 +55,11 @@ def test_simulated_sequence_reads_as_m3ed(sim_root):
 
 
 def test_simulated_samples(sim_root):
-    pytest.importorskip("evloc_jax.events.windows", reason="the events package is not merged yet")
     from types import SimpleNamespace
 
-    from test_data_samples import _cfg
     from evloc_jax.data.samples import SampleSource
 
-    cfg = _cfg(sim_root, train_sequences=("sim",), test_sequence="sim", representation="ts",
+    cfg = data_config(sim_root, train_sequences=("sim",), test_sequence="sim", representation="ts",
                crop=(40, 56), margin=1)
     test = SampleSource(cfg, "test")
     s = test.sample(0)

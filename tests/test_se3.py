@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from evloc_jax.data.splits import write_perturbations
 from evloc_jax.geometry import se3
 
 
@@ -114,7 +115,8 @@ def test_authors_csv_loads(shared_file):
     mvsec = se3.read_perturbations(shared_file("data/init_poses/mvsec_indoor_flying3_5.00_0.50.csv"))
     assert m3ed.shape == (420, 6) and mvsec.shape == (610, 6) and m3ed.dtype == np.float64
     # First row of the file, read independently.
-    first = np.array(open(shared_file("data/init_poses/m3ed_falcon_indoor_flight_3_5.00_0.50.csv")).readlines()[1].split(","), float)
+    lines = shared_file("data/init_poses/m3ed_falcon_indoor_flight_3_5.00_0.50.csv").read_text().splitlines()
+    first = np.array(lines[1].split(","), float)
     np.testing.assert_array_equal(m3ed[0], first[1:])
     for p in (m3ed, mvsec):  # the authors' sets: 5 deg, 0.5 m, z within 10 cm
         assert np.abs(p[:, :2]).max() <= 0.5 and np.abs(p[:, 2]).max() <= 0.1
@@ -124,7 +126,7 @@ def test_authors_csv_loads(shared_file):
 def test_csv_round_trip_and_errors(tmp_path, shared_file):
     params = se3.read_perturbations(shared_file("data/init_poses/m3ed_falcon_indoor_flight_3_5.00_0.50.csv"))
     out = tmp_path / "sub" / "p.csv"
-    se3.write_perturbations(out, params)
+    write_perturbations(out, params)
     np.testing.assert_array_equal(se3.read_perturbations(out), params)
     assert [p.name for p in out.parent.iterdir()] == ["p.csv"]  # no temporary left behind
     assert out.read_text().splitlines()[0] == "id,tx,ty,tz,rx,ry,rz"
@@ -145,4 +147,4 @@ def test_csv_round_trip_and_errors(tmp_path, shared_file):
     with pytest.raises(FileNotFoundError):
         se3.read_perturbations(tmp_path / "missing.csv")
     with pytest.raises(ValueError, match=r"\(N, 6\)"):
-        se3.write_perturbations(out, np.zeros((3, 5)))
+        write_perturbations(out, np.zeros((3, 5)))

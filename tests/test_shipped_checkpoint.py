@@ -12,14 +12,14 @@ import pytest
 
 
 def test_shipped_checkpoint_is_small_and_matches_its_config():
-    from evloc_jax.config import load_config, model_config
-    from evloc_jax.demo import DEFAULT_CKPT
+    from evloc_jax.commands.demo import DEFAULT_CKPT
+    from evloc_jax.config import load_config
     from evloc_jax.models import release
 
     assert DEFAULT_CKPT.is_file(), f"{DEFAULT_CKPT} is missing from the checkout"
     assert DEFAULT_CKPT.stat().st_size < 6e6
     cfg = load_config(DEFAULT_CKPT.with_suffix(".toml"))
-    assert cfg.data.crop == (128, 160)  # the whole SMALL_SENSOR, as the last stages trained
+    assert cfg.data.crop == (128, 160)  # the whole "small" preset camera, as the last stages trained
     state = release.read_state_dict(DEFAULT_CKPT)
     floats = [v for v in state.values() if np.issubdtype(v.dtype, np.floating)]
     assert floats and all(v.dtype == np.float16 for v in floats)  # exported in float16
@@ -27,7 +27,7 @@ def test_shipped_checkpoint_is_small_and_matches_its_config():
     n = sum(int(np.prod(v.shape)) for v in floats)
     assert 2e6 < n < 3e6  # 2.35 M parameters (docs/results.md)
     inferred = release.infer_config(state)
-    expected = model_config(cfg)
+    expected = cfg.model
     assert tuple(inferred.encoder_widths) == tuple(expected.encoder_widths)
     assert inferred.hidden_dim == expected.hidden_dim
     assert inferred.corr_levels == expected.corr_levels

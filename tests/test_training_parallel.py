@@ -10,10 +10,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 SCRIPT = textwrap.dedent("""
-    import json, sys
-    sys.path.insert(0, "tests")
+    import json
     import jax, numpy as np, optax
-    from test_training_support import StandIn, synthetic_batches, tiny_config
+    from conftest import StandIn, synthetic_batches, tiny_config
     from evloc_jax.training import parallel
     from evloc_jax.training.state import create_train_state, seed_keys
     from evloc_jax.training.steps import eval_step_fn, select_batch, train_step_fn
@@ -60,7 +59,7 @@ SCRIPT = textwrap.dedent("""
 
 def test_sharded_step_equals_single_device_step():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+               JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]))
     proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -74,15 +73,22 @@ def test_sharded_step_equals_single_device_step():
 
 def test_batch_that_does_not_split_is_refused():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+               JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]))
     code = textwrap.dedent("""
         import numpy as np
+        from evloc_jax.data.pipeline import ArrayDataset, Loader
         from evloc_jax.training import parallel
         try:
             parallel.shard_batch({"depth": np.zeros((3, 4, 4, 1))}, parallel.make_mesh())
         except ValueError as err:
             print("REFUSED", err)
+        try:  # before any step: the loader's batch against this process's devices
+            parallel.check_share(Loader(ArrayDataset({"x": np.zeros((8, 1))}), 3))
+        except ValueError as err:
+            print("EARLY", err)
     """)
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=120)
     assert "REFUSED" in proc.stdout and "multiple of 2" in proc.stdout, proc.stdout + proc.stderr
+    assert "EARLY train_iter: 3 samples per batch do not split over the 2 devices of this " \
+           "process; make data.batch_size a multiple of 2" in proc.stdout, proc.stdout

@@ -25,7 +25,6 @@ callers (the same values).
 from __future__ import annotations
 
 import math
-from typing import Sequence
 
 import flax.struct
 import jax

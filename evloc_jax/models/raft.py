@@ -15,13 +15,12 @@ of an iteration but its carry.
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from evloc_jax.models.confidence import ConfidenceHead
 from evloc_jax.models.config import RAFTConfig
 from evloc_jax.models.corr import flat_pyramid, lookup
 from evloc_jax.models.encoders import BasicEncoder
@@ -33,13 +32,11 @@ from evloc_jax.models.upsample import convex_upsample
 
 class RAFTOutput(NamedTuple):
     """flow_up (iters, B, H, W, 2) px after each iteration; flow_low (B, H/8, W/8, 2) px after the
-    last one; aux (iters, B, 6) [tx, ty, tz (m), rx, ry, rz (rad)] from the OAM, or None;
-    confidence (B, H, W) logits that the last flow is accurate (the confidence head), or None."""
+    last one; aux (iters, B, 6) [tx, ty, tz (m), rx, ry, rz (rad)] from the OAM, or None."""
 
     flow_up: jax.Array
     flow_low: jax.Array
-    aux: Optional[jax.Array]
-    confidence: Optional[jax.Array] = None
+    aux: jax.Array | None
 
 
 def coords_grid(b: int, h: int, w: int) -> jax.Array:
@@ -121,7 +118,7 @@ class EventDepthRAFT(nn.Module):
                              f"{h} x {w}: set RAFTConfig.image_size to the input size")
 
     @nn.compact
-    def __call__(self, depth: jax.Array, events: jax.Array, *, iters: Optional[int] = None,
+    def __call__(self, depth: jax.Array, events: jax.Array, *, iters: int | None = None,
                  train: bool = False) -> RAFTOutput:
         cfg = self.config
         iters = cfg.iters if iters is None else int(iters)
@@ -154,16 +151,11 @@ class EventDepthRAFT(nn.Module):
                        in_axes=(nn.broadcast, nn.broadcast, nn.broadcast), length=iters)
         (coords1, net), (flow_up, flow_low) = scan(block, (coords0, net), pyramid, gru_ctx, coords0)
 
-        confidence = None
-        if cfg.confidence:
-            corr = lookup(pyramid, coords1, cfg.corr_radius)
-            confidence = ConfidenceHead(name="confidence_head")(net, corr, coords1 - coords0)
-
         aux = None
         if cfg.oam:
             warped = warp_features(fmap1, flow_low, cfg.oam_warp)
             aux = OffsetHead(cfg.oam_dropout, name="offset_head")(warped, fmap2, train)
-        return RAFTOutput(flow_up=flow_up, flow_low=flow_low[-1], aux=aux, confidence=confidence)
+        return RAFTOutput(flow_up=flow_up, flow_low=flow_low[-1], aux=aux)
 
 
 def variable_shapes(model: EventDepthRAFT, batch_size: int = 1) -> dict:

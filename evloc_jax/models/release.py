@@ -19,11 +19,12 @@ import collections
 import os
 import pickle
 import re
+import secrets
 import struct
-import tempfile
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -112,7 +113,7 @@ class RestrictedUnpickler(pickle.Unpickler):
             try:
                 raw = self._zf.read(member)
             except KeyError:
-                raise ValueError(f"{self._source}: storage {member} is missing (truncated file?)")
+                raise ValueError(f"{self._source}: storage {member} is missing (truncated file?)") from None
             dtype = stype.dtype.newbyteorder("<" if self._byteorder == "little" else ">")
             if len(raw) < int(numel) * dtype.itemsize:
                 raise ValueError(f"{self._source}: storage {member} has {len(raw)} bytes, "
@@ -143,10 +144,10 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
                 obj = RestrictedUnpickler(fh, zf, prefix, byteorder, str(path)).load()
     except zipfile.BadZipFile as e:
         raise ValueError(f"{path}: not a complete zip archive ({e}); the file is truncated or "
-                         f"corrupt, or a legacy (pre-1.6) torch file: re-save it with torch.save")
+                         f"corrupt, or a legacy (pre-1.6) torch file: re-save it with torch.save") from None
     except (EOFError, pickle.UnpicklingError, TypeError, KeyError, IndexError, AttributeError,
             struct.error) as e:
-        raise ValueError(f"{path}: corrupt data.pkl ({type(e).__name__}: {e})")
+        raise ValueError(f"{path}: corrupt data.pkl ({type(e).__name__}: {e})") from None
     return _unwrap(obj, path)
 
 
@@ -247,7 +248,6 @@ def infer_config(sd: Mapping[str, np.ndarray], image_size=None, **overrides) -> 
               feature_dim=shape("fnet_event.conv2.weight")[0], hidden_dim=hidden,
               context_dim=shape("cnet.conv2.weight")[0] - hidden, corr_levels=levels,
               corr_radius=radius, oam="offset_head.fc1.weight" in sd,
-              confidence="confidence_head.conv1.weight" in sd,
               context_norm="batch" if "cnet.norm1.weight" in sd else "instance",
               encoder_widths=(shape("fnet_event.conv1.weight")[0],
                               shape("fnet_event.layer2.0.conv1.weight")[0],
@@ -383,10 +383,11 @@ def write_state_dict(path: str | os.PathLike, sd: Mapping[str, np.ndarray],
         w.tensor(str(i), storage, tuple(int(s) for s in arr.shape), int(arr.size))
         blobs.append((str(i), arr.tobytes()))
     w.buf += b"u."  # SETITEMS, STOP
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
+    # a new file of a unique hidden name, made by open() so that it has the umask's mode (0644
+    # by default; mkstemp would give 0600), then renamed: atomic, and nothing left on an error
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
+        with open(tmp, "xb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED) as zf:
             def put(name, data):
                 info = zipfile.ZipInfo(f"{archive}/{name}", date_time=(1980, 1, 1, 0, 0, 0))
                 start = zf.fp.tell() + 30 + len(info.filename.encode())

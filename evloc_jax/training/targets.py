@@ -20,7 +20,7 @@ OAM_KEYS = ("points", "valid", "perturbation", "intrinsics")
 
 
 def oam_targets(aux, batch: dict, *, mode: str, kernel: int, threshold: float,
-                max_flow: float = 400.0, out_of_view: bool = False):
+                max_flow: float = 400.0):
     """Per-iteration targets from the auxiliary transforms.
 
     aux: (iters, B, 6); batch: points (B,N,3) true-camera frame metres, valid (B,N) bool,
@@ -46,7 +46,8 @@ def oam_targets(aux, batch: dict, *, mode: str, kernel: int, threshold: float,
     S = batch["perturbation"]  # (B,4,4)
     S_new = S[None] @ se3.params_to_transform(aux)  # (iters,B,4,4) corrected S_gt @ T_au
     to_new = S_new @ se3.invert_transform(S)[None]  # X_true -> X_new
-    points_new = se3.transform_points(to_new, jnp.broadcast_to(batch["points"], S_new.shape[:2] + batch["points"].shape[1:]))
+    points = jnp.broadcast_to(batch["points"], S_new.shape[:2] + batch["points"].shape[1:])
+    points_new = se3.transform_points(to_new, points)
 
     # samples without a view (data: view_ok False) carry zero intrinsics and no valid point
     intrinsics = batch["intrinsics"]
@@ -54,8 +55,7 @@ def oam_targets(aux, batch: dict, *, mode: str, kernel: int, threshold: float,
 
     def one(points, valid, s, intr):
         out = fn(points, valid, s, Intrinsics.from_array(intr), height, width,
-                 kernel=kernel, threshold=threshold, max_flow=max_flow,
-                 out_of_view=out_of_view)
+                 kernel=kernel, threshold=threshold, max_flow=max_flow)
         return out.flow, out.mask
 
     per_batch = jax.vmap(one, in_axes=(0, 0, 0, 0))
@@ -72,5 +72,4 @@ def step_targets(out, batch: dict, cfg):
     if not cfg.model.oam or aux is None:
         return batch["flow"], batch["mask"]
     return oam_targets(aux, batch, mode=cfg.train.oam_gradient, kernel=cfg.data.occlusion_kernel,
-                       threshold=cfg.data.occlusion_threshold,
-                       out_of_view=cfg.data.target_out_of_view)
+                       threshold=cfg.data.occlusion_threshold)

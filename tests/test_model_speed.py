@@ -1,0 +1,92 @@
+"""The fast network computes what the plain one computes: values and gradients.
+
+``experiments.baseline_model.BaselineRAFT`` is the network written the obvious way (autodiff
+everywhere, the 5-D correlation volume pooled level by level, the GRU gates convolved whole at
+every iteration). ``EventDepthRAFT`` replaces its backward passes by hand-written ones, computes
+the pyramid from pooled features and the context's share of the gates once (docs/models.md,
+"Speed"); on the same variables and batch both must give the same flows and the same gradients.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from evloc_jax.models import EventDepthRAFT, RAFTConfig, init_variables
+from evloc_jax.models.layers import conv2d
+from experiments.baseline_model import BaselineRAFT
+
+
+def _sequence_loss(flow_up, flow, mask):
+    """The training loss written out: gamma^(n-1-i) weighted mean L1 over the valid pixels."""
+    n = flow_up.shape[0]
+    weights = 0.8 ** jnp.arange(n - 1, -1, -1, dtype=jnp.float32)
+    err = jnp.abs(flow_up - flow[None]).sum(-1)  # (n, B, H, W)
+    per_iter = (err * mask[None]).sum((1, 2, 3)) / jnp.maximum(mask.sum(), 1)
+    return (weights * per_iter).sum()
+
+
+@pytest.mark.parametrize("oam", [False, True])
+def test_fast_network_equals_plain_network_values_and_gradients(oam):
+    cfg = RAFTConfig(feature_dim=32, hidden_dim=16, context_dim=16, corr_levels=2, corr_radius=2,
+                     encoder_widths=(16, 24, 32), event_channels=3, image_size=(32, 48),
+                     oam=oam, dropout=0.0, oam_dropout=0.0)
+    fast, plain = EventDepthRAFT(cfg), BaselineRAFT(cfg)
+    variables = init_variables(fast, jax.random.PRNGKey(3))
+    rng = np.random.default_rng(0)
+    depth = jnp.asarray(rng.uniform(size=(2, 32, 48, 1)), jnp.float32)
+    events = jnp.asarray(rng.uniform(size=(2, 32, 48, 3)), jnp.float32)
+    flow = jnp.asarray(rng.normal(0, 3, size=(2, 32, 48, 2)), jnp.float32)
+    mask = jnp.asarray(rng.uniform(size=(2, 32, 48)) < 0.4, jnp.float32)
+
+    def loss(model):
+        def f(params):
+            out, _ = model.apply({"params": params, "batch_stats": variables["batch_stats"]},
+                                 depth, events, iters=3, train=True, mutable=["batch_stats"])
+            total = _sequence_loss(out.flow_up, flow, mask)
+            if oam:
+                total = total + jnp.sum(out.aux ** 2)
+            return total, out
+        return jax.jit(jax.value_and_grad(f, has_aux=True))
+
+    (l_fast, out_fast), g_fast = loss(fast)(variables["params"])
+    (l_plain, out_plain), g_plain = loss(plain)(variables["params"])
+    np.testing.assert_allclose(out_fast.flow_up, out_plain.flow_up, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(l_fast, l_plain, rtol=1e-5)
+    flat_fast = jax.tree_util.tree_leaves_with_path(g_fast)
+    flat_plain = dict(jax.tree_util.tree_leaves_with_path(g_plain))
+    assert len(flat_fast) == len(flat_plain)
+    for path, a in flat_fast:
+        b = np.asarray(flat_plain[path])
+        # 1e-6: biases before an instance norm have a zero gradient, both give float noise
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=2e-4 * float(np.abs(b).max()) + 1e-6,
+                                   err_msg=jax.tree_util.keystr(path))
+
+
+@pytest.mark.parametrize("shape,kernel,stride,padding", [
+    ((1, 130, 70, 3), (7, 7), 2, (3, 3)),   # the encoders' first layer, row blocks (> 2048 px)
+    ((2, 20, 18, 4), (3, 3), 2, (1, 1)),    # a strided residual block, one product per tap
+    ((1, 80, 60, 5), (3, 3), 1, (1, 1)),    # stride 1, row blocks
+    ((2, 9, 11, 6), (1, 1), 2, (0, 0)),     # a strided 1x1 downsampling convolution
+])
+def test_conv2d_gradients_equal_autodiff(shape, kernel, stride, padding):
+    """conv2d's hand-written backward against autodiff of lax.conv_general_dilated."""
+    kx, kw, kg = jax.random.split(jax.random.PRNGKey(11), 3)
+    x = jax.random.normal(kx, shape)
+    w = jax.random.normal(kw, (*kernel, shape[-1], 7))
+    ph, pw = padding
+
+    def ref(x, w):
+        return lax.conv_general_dilated(x, w, (stride, stride), ((ph, ph), (pw, pw)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    g = jax.random.normal(kg, ref(x, w).shape)
+    np.testing.assert_allclose(conv2d(x, w, stride, padding), ref(x, w), rtol=1e-5, atol=1e-4)
+    want = jax.grad(lambda a, b: jnp.sum(ref(a, b) * g), argnums=(0, 1))(x, w)
+    got = jax.grad(lambda a, b: jnp.sum(conv2d(a, b, stride, padding) * g), argnums=(0, 1))(x, w)
+    for a, b in zip(got, want):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.abs(b).max()))
