@@ -10,7 +10,8 @@ Implementations (``--impls``): ``new`` is ``evloc_jax.models.EventDepthRAFT``; `
 ``experiments/baseline_model.py``, a frozen copy of the network before the speed work (docs/
 models.md, "Speed"), with the same parameter tree, so both run on the same variables and batch.
 
-Cases: the forward in test mode (``iters`` iterations, the last upsampled flow returned) and the
+Cases: the forward in test mode (``iters`` iterations, the last upsampled flow returned: the new
+network, called as inference calls it, upsamples only that one) and the
 training step of ``evloc_jax.training.steps`` (sequence loss, gamma 0.8, global-norm clipping,
 AdamW, batch-norm statistics, the state donated), at 256 x 320 and 600 x 960 with the release's
 network (6,308,704 parameters), and at the synthetic configs' crops and networks
@@ -21,8 +22,8 @@ Per case and implementation: compile time (``lower().compile()``); the median st
 ``--rounds`` rounds that alternate between the implementations (after one warm-up call each), so
 that both see the same load on a shared machine; XLA's own memory count of the compiled step
 (``compiled.memory_analysis()``: arguments + outputs + temporaries - aliased, "XLA GB"); and the
-peak resident memory of a fresh subprocess that compiles and runs the case once (``getrusage``
-max RSS, "RSS GB": includes the Python/JAX runtime, ~0.3 GB, and the compiler). A case whose XLA
+peak resident memory of a fresh subprocess that compiles and runs the case once (its VmHWM,
+"RSS GB": includes the Python/JAX runtime, ~0.3 GB, and the compiler). A case whose XLA
 count exceeds ``--max-gb`` is compiled but not run (its memory is reported, its time is not).
 Ratios are baseline / new (> 1: new is faster / leaner).
 """
@@ -121,7 +122,10 @@ class Case:
         data = random_batch(self.raft_cfg, self.size, self.batch)
         if self.kind == "forward":
             model, iters = self.model, self.iters
-            self.fn = jax.jit(lambda v, d, e: model.apply(v, d, e, iters=iters).flow_up[-1])
+            # what inference computes: the last upsampled flow (the new network upsamples only
+            # that one, the baseline every iteration's, as it always did)
+            extra = {"every_iteration": False} if impl == "new" else {}
+            self.fn = jax.jit(lambda v, d, e: model.apply(v, d, e, iters=iters, **extra).flow_up[-1])
             self.args = [variables, data["depth"], data["events"]]
         else:
             from evloc_jax.training.optim import make_optimizer
@@ -167,17 +171,30 @@ class Case:
         return dt
 
 
-def child(case: str, impl: str, remat: bool, max_gb: float) -> dict:
-    """Compile and run one case once in this (fresh) process; its peak RSS and XLA count."""
+def peak_rss() -> int:
+    """This process's peak resident memory in bytes: VmHWM of /proc/self/status, which starts
+    afresh at exec (getrusage's ru_maxrss does not: a child forked from a large benchmark process
+    inherits its parent's peak), else getrusage."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
     import resource
 
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+
+
+def child(case: str, impl: str, remat: bool, max_gb: float) -> dict:
+    """Compile and run one case once in this (fresh) process; its peak RSS and XLA count."""
     c = Case(case, impl, remat)
     compile_s = c.compile()
     xla = c.xla_bytes()
     ran = xla["peak"] <= max_gb * 2**30
     if ran:
         c.run()
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+    rss = peak_rss()
     return {"case": case, "impl": impl, "compile_s": compile_s, "xla": xla, "ran": ran,
             "rss": rss}
 

@@ -90,3 +90,24 @@ def test_conv2d_gradients_equal_autodiff(shape, kernel, stride, padding):
     for a, b in zip(got, want):
         assert a.shape == b.shape
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.abs(b).max()))
+
+
+@pytest.mark.parametrize("oam", [False, True])
+def test_last_flow_alone_equals_the_last_of_all(oam):
+    """A test-mode forward that upsamples only the last iteration gives that iteration's flow
+    (and the same low-resolution flow and OAM output) as the forward that upsamples all."""
+    cfg = RAFTConfig(feature_dim=32, hidden_dim=16, context_dim=16, corr_levels=2, corr_radius=2,
+                     encoder_widths=(16, 24, 32), event_channels=2, image_size=(32, 40), oam=oam)
+    model = EventDepthRAFT(cfg)
+    variables = init_variables(model, jax.random.PRNGKey(5))
+    rng = np.random.default_rng(1)
+    depth = jnp.asarray(rng.uniform(size=(2, 32, 40, 1)), jnp.float32)
+    events = jnp.asarray(rng.uniform(size=(2, 32, 40, 2)), jnp.float32)
+    every = model.apply(variables, depth, events, iters=4)
+    last = model.apply(variables, depth, events, iters=4, every_iteration=False)
+    assert every.flow_up.shape == (4, 2, 32, 40, 2) and last.flow_up.shape == (1, 2, 32, 40, 2)
+    assert float(jnp.abs(every.flow_up[-1] - every.flow_up[-2]).max()) > 1e-4  # they move
+    np.testing.assert_allclose(last.flow_up[0], every.flow_up[-1], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(last.flow_low, every.flow_low, rtol=1e-6, atol=1e-6)
+    if oam:
+        np.testing.assert_allclose(last.aux, every.aux, rtol=1e-6, atol=1e-7)

@@ -31,8 +31,9 @@ from evloc_jax.models.upsample import convex_upsample
 
 
 class RAFTOutput(NamedTuple):
-    """flow_up (iters, B, H, W, 2) px after each iteration; flow_low (B, H/8, W/8, 2) px after the
-    last one; aux (iters, B, 6) [tx, ty, tz (m), rx, ry, rz (rad)] from the OAM, or None."""
+    """flow_up (iters, B, H, W, 2) px after each iteration (after the last only, (1, B, H, W, 2),
+    when called with ``every_iteration=False``); flow_low (B, H/8, W/8, 2) px after the last one;
+    aux (iters, B, 6) [tx, ty, tz (m), rx, ry, rz (rad)] from the OAM, or None."""
 
     flow_up: jax.Array
     flow_low: jax.Array
@@ -57,15 +58,18 @@ class RefinementStep(UpdateBlock):
         return _iterate(self, carry, pyramid, self.context(inp), coords0, radius=self.corr_radius)
 
 
-def _iterate(block, carry, pyramid, ctx, coords0, *, radius):
-    """The scan body: lookup at coords1, update, upsampling -> new carry, (flow_up, flow_low)."""
+def _iterate(block, carry, pyramid, ctx, coords0, *, radius, upsample=True):
+    """The scan body: lookup at coords1, update, upsampling -> new carry, (flow_up, flow_low);
+    with ``upsample`` False, new carry, flow_low (no mask head, no upsampling)."""
     coords1, net = carry
     coords1 = jax.lax.stop_gradient(coords1)  # detached at the start of each iteration
     with jax.named_scope("corr_lookup"):
         corr = lookup(pyramid, coords1, radius)
-    net, mask, delta = block.step(net, ctx, corr, coords1 - coords0)
+    net, mask, delta = block.step(net, ctx, corr, coords1 - coords0, with_mask=upsample)
     coords1 = coords1 + delta  # F(t+1) = F(t) + Delta(t)
     flow_low = coords1 - coords0
+    if not upsample:
+        return (coords1, net), flow_low
     with jax.named_scope("upsample"):
         flow_up = convex_upsample(flow_low, mask)
     return (coords1, net), (flow_up, flow_low)
@@ -119,7 +123,10 @@ class EventDepthRAFT(nn.Module):
 
     @nn.compact
     def __call__(self, depth: jax.Array, events: jax.Array, *, iters: int | None = None,
-                 train: bool = False) -> RAFTOutput:
+                 train: bool = False, every_iteration: bool = True) -> RAFTOutput:
+        """``every_iteration=False`` upsamples only the last iteration's flow (``flow_up`` is then
+        (1, B, H, W, 2), the same values as the last of all): what inference needs, ~17 % of
+        the update block's work less per iteration (docs/models.md, "Speed")."""
         cfg = self.config
         iters = cfg.iters if iters is None else int(iters)
         if iters < 1:
@@ -145,17 +152,31 @@ class EventDepthRAFT(nn.Module):
         coords0 = coords_grid(b, h, w)
         block = UpdateBlock(cfg.hidden_dim, cfg.context_dim, name="update_block")
         gru_ctx = block.context(inp)  # the context's share of the GRU gates, once
-        body = functools.partial(_iterate, radius=cfg.corr_radius)
+        body = functools.partial(_iterate, radius=cfg.corr_radius, upsample=every_iteration)
         body = nn.remat(body, prevent_cse=False, policy=_save_conv_outputs(cfg.remat))
         scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
                        in_axes=(nn.broadcast, nn.broadcast, nn.broadcast), length=iters)
-        (coords1, net), (flow_up, flow_low) = scan(block, (coords0, net), pyramid, gru_ctx, coords0)
+        (coords1, net), flows = scan(block, (coords0, net), pyramid, gru_ctx, coords0)
+        if every_iteration:
+            flow_up, flow_low = flows
+        else:  # the last iteration's mask, from its hidden state, as the scan would have made it
+            flow_low = flows
+            with jax.named_scope("upsample"):
+                flow_up = convex_upsample(flow_low[-1], block.mask(net))[None]
 
         aux = None
         if cfg.oam:
             warped = warp_features(fmap1, flow_low, cfg.oam_warp)
             aux = OffsetHead(cfg.oam_dropout, name="offset_head")(warped, fmap2, train)
         return RAFTOutput(flow_up=flow_up, flow_low=flow_low[-1], aux=aux)
+
+
+def last_flow(model, variables, depth: jax.Array, events: jax.Array, iters: int) -> jax.Array:
+    """(B, H, W, 2) px: the upsampled flow of the last of ``iters`` test-mode iterations of
+    ``model`` (an ``EventDepthRAFT`` upsamples only that one; any other module with the same
+    call, e.g. a stand-in in tests, is applied as it is)."""
+    extra = {"every_iteration": False} if isinstance(model, EventDepthRAFT) else {}
+    return model.apply(variables, depth, events, iters=iters, train=False, **extra).flow_up[-1]
 
 
 def variable_shapes(model: EventDepthRAFT, batch_size: int = 1) -> dict:

@@ -143,9 +143,19 @@ class UpdateBlock(nn.Module):
         mask = 0.25 * self.mask_2(both[..., 256:])  # scaled to balance gradients
         return mask, delta
 
-    def step(self, net, ctx, corr, flow):
+    def mask(self, net):
+        """net -> the upsampling mask (B, h, w, 576) alone (the mask head of ``heads``)."""
+        km, bm = self.mask_0()
+        hidden = nn.relu(conv2d_same(net, km, (1, 1)) + bm)
+        return 0.25 * self.mask_2(hidden)
+
+    def step(self, net, ctx, corr, flow, *, with_mask: bool = True):
+        """One iteration -> (net', mask, delta), or (net', None, delta) when ``with_mask`` is
+        False (the flow head alone: a test-mode forward upsamples only the last flow)."""
         motion = self.encoder(flow, corr)
         net = self.gru.step(net, motion, ctx)
+        if not with_mask:
+            return net, None, self.flow_head(net)
         mask, delta = self.heads(net)
         return net, mask, delta
 

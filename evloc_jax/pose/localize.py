@@ -31,6 +31,7 @@ import numpy as np
 
 from evloc_jax.geometry.camera import Intrinsics
 from evloc_jax.geometry.depth import MAX_DEPTH, OCCLUSION_KERNEL, OCCLUSION_THRESHOLD, pad_rows, visible_depth_map
+from evloc_jax.models.raft import last_flow
 from evloc_jax.pose.edge_alignment import EdgeAlignment, refine_poses
 from evloc_jax.pose.pnp import PnPOptions, solve_pnp_batch, stack_results
 
@@ -90,9 +91,7 @@ class Localization(NamedTuple):
     flow: np.ndarray
 
 
-@functools.partial(jax.jit, static_argnames=("model", "iters"))
-def _last_flow(model, variables, depth, events, iters):
-    return model.apply(variables, depth, events, iters=iters, train=False).flow_up[-1]
+_last_flow = jax.jit(last_flow, static_argnames=("model", "iters"))
 
 
 def network_predictor(model, variables, iters: int) -> FlowPredictor:
@@ -111,7 +110,7 @@ def network_predictor(model, variables, iters: int) -> FlowPredictor:
         try:
             hash(model)
         except TypeError:
-            flow = model.apply(variables, depth, events, iters=iters, train=False).flow_up[-1]
+            flow = last_flow(model, variables, depth, events, iters)
         else:
             flow = _last_flow(model, variables, depth, events, iters)
         return np.asarray(flow)

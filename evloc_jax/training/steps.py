@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from evloc_jax.models.raft import last_flow
 from evloc_jax.training.loss import flow_metrics, sequence_loss
 from evloc_jax.training.pose_loss import pose_loss
 from evloc_jax.training.targets import OAM_KEYS, step_targets
@@ -88,8 +89,8 @@ def eval_step_fn(model, cfg):
 
     def step(state, batch):
         variables = {"params": state.params, "batch_stats": state.batch_stats}
-        out = model.apply(variables, batch["depth"], batch["events"], iters=iters, train=False)
-        return flow_metrics(out.flow_up[-1], batch["flow"], batch["mask"])
+        flow = last_flow(model, variables, batch["depth"], batch["events"], iters)
+        return flow_metrics(flow, batch["flow"], batch["mask"])
 
     return step
 
