@@ -104,15 +104,19 @@ def random_batch(raft_cfg, size, batch, seed=0) -> dict:
 
 
 class Case:
-    """One (case, implementation): ``compile()`` then ``run()`` (one timed call, state threaded)."""
+    """One (case, implementation): ``compile()`` then ``run()`` (one timed call, state threaded).
 
-    def __init__(self, case: str, impl: str, remat: bool = False, variables=None):
+    ``setup``: (Config, kind, (H, W), batch, iters) in place of ``experiment_config(case,
+    remat)``, for a case that is not in ``CASES`` (e.g. a shrunken one)."""
+
+    def __init__(self, case: str, impl: str, remat: bool = False, variables=None, setup=None):
         import jax
 
         from evloc_jax.models import EventDepthRAFT, init_variables
 
         self.case, self.impl = case, impl
-        self.cfg, self.kind, self.size, self.batch, self.iters = experiment_config(case, remat)
+        self.cfg, self.kind, self.size, self.batch, self.iters = (
+            setup if setup is not None else experiment_config(case, remat))
         self.raft_cfg = self.cfg.model
         self.model = make_model(impl, self.raft_cfg)
         if variables is None:

@@ -16,7 +16,7 @@ import experiments
 from conftest import REPO_ROOT  # tests/ is on sys.path (rootdir)
 
 # the scripts the walk must find (a walk that finds nothing must not pass)
-EXPECTED = {"ablations", "bench_events", "bench_geometry", "bench_simulator", "synthetic_benchmark",
+EXPECTED = {"ablations", "bench_events", "bench_geometry", "bench_simulator", "device_bench", "synthetic_benchmark",
             "synthetic_chain", "synthetic_data", "tune_on_validation",
             "diagnostics.perturbation_scaling", "diagnostics.pnp_sensitivity",
             "diagnostics.simulate_preview"}
