@@ -1,7 +1,9 @@
 """The network as it was before the speed work: the baseline of experiments/bench_model.py.
 
-A frozen copy of evloc_jax.models (layers, encoders, corr, update, upsample, raft) before the
-lookup, GRU, encoder and memory changes described in docs/models.md ("Speed"), so the benchmark
+A frozen copy of the parts of evloc_jax.models (convolution, encoders, lookup, update block,
+network) that the lookup, GRU, encoder and memory changes of docs/models.md ("Speed") replaced;
+the parts those changes left alone (norms, the correlation volume and its pyramid on 5-D
+volumes, the convex upsampling, input checks) are the package's own, so the benchmark
 can measure the old and new implementations side by side in one process, and the tests can check
 that the new one gives the old one's values and gradients. ``BaselineRAFT(config)`` has exactly
 the parameter tree of ``EventDepthRAFT(config)``; the OAM is the package's own (unchanged by
@@ -17,39 +19,16 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from jax import lax
 
 from evloc_jax.models.config import RAFTConfig
+from evloc_jax.models.corr import build_pyramid, correlation_volume
+from evloc_jax.models.encoders import norm_layer
+from evloc_jax.models.layers import _conv, _normal, _pair, _uniform  # unchanged helpers
 from evloc_jax.models.oam import OffsetHead, warp_features
-from evloc_jax.models.raft import RAFTOutput
+from evloc_jax.models.raft import EventDepthRAFT, RAFTOutput, coords_grid
+from evloc_jax.models.upsample import convex_upsample
 
-# ---- evloc_jax/models/layers.py as it was ----
-EPS = 1e-5
-
-
-def _uniform(bound: float):
-    def init(key, shape, dtype=jnp.float32):
-        return jax.random.uniform(key, shape, dtype, -bound, bound)
-
-    return init
-
-
-def _normal(std: float):
-    def init(key, shape, dtype=jnp.float32):
-        return std * jax.random.normal(key, shape, dtype)
-
-    return init
-
-
-def _pair(v: int | Sequence[int]) -> tuple[int, int]:
-    return (int(v), int(v)) if isinstance(v, int) else (int(v[0]), int(v[1]))
-
-
-def _conv(x: jax.Array, kernel: jax.Array, stride: int, padding: tuple[int, int]) -> jax.Array:
-    ph, pw = padding
-    return lax.conv_general_dilated(x, kernel, window_strides=(stride, stride),
-                                    padding=((ph, ph), (pw, pw)),
-                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
+# ---- evloc_jax/models/layers.py as it was (the convolution) ----
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
@@ -120,65 +99,7 @@ class Conv2d(nn.Module):
         return y + bias
 
 
-class Linear(nn.Module):
-    """Fully connected layer. x (..., in) -> (..., features)."""
-
-    features: int
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        bound = 1.0 / math.sqrt(x.shape[-1])
-        kernel = self.param("kernel", _uniform(bound), (x.shape[-1], self.features))
-        bias = self.param("bias", _uniform(bound), (self.features,))
-        return x @ kernel + bias
-
-
-def instance_norm(x: jax.Array) -> jax.Array:
-    """Instance norm without affine: x (B, H, W, C), normalised over H, W per sample and channel."""
-    mean = jnp.mean(x, axis=(1, 2), keepdims=True)
-    var = jnp.mean(jnp.square(x - mean), axis=(1, 2), keepdims=True)
-    return (x - mean) * lax.rsqrt(var + EPS)
-
-
-class BatchNorm(nn.Module):
-    """Batch norm over (B, H, W) per channel, PyTorch semantics (see module docstring)."""
-
-    momentum: float = 0.1  # PyTorch convention: weight of the new batch statistic
-
-    @nn.compact
-    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
-        c = x.shape[-1]
-        scale = self.param("scale", nn.initializers.ones, (c,))
-        bias = self.param("bias", nn.initializers.zeros, (c,))
-        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
-        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
-        if train:
-            mean = jnp.mean(x, axis=(0, 1, 2))
-            var = jnp.mean(jnp.square(x - mean), axis=(0, 1, 2))
-            if not self.is_initializing():
-                n = x.shape[0] * x.shape[1] * x.shape[2]
-                unbiased = var * (n / max(n - 1, 1))
-                m = self.momentum
-                ra_mean.value = (1.0 - m) * ra_mean.value + m * lax.stop_gradient(mean)
-                ra_var.value = (1.0 - m) * ra_var.value + m * lax.stop_gradient(unbiased)
-        else:
-            mean, var = ra_mean.value, ra_var.value
-        return (x - mean) * (lax.rsqrt(var + EPS) * scale) + bias
-
-
 # ---- evloc_jax/models/encoders.py as it was ----
-NORMS = ("instance", "batch")
-
-
-def norm_layer(kind: str, name: str):
-    """A norm applied as ``f(x, train)``: instance norm (no params) or BatchNorm named ``name``."""
-    if kind == "instance":
-        return lambda x, train: instance_norm(x)
-    if kind == "batch":
-        return BatchNorm(name=name)
-    raise ValueError(f"norm must be one of {NORMS}, got {kind!r}")
-
-
 class ResidualBlock(nn.Module):
     """conv3x3-norm-ReLU-conv3x3-norm-ReLU + shortcut (1x1 strided conv + norm when stride 2)."""
 
@@ -223,28 +144,6 @@ class BasicEncoder(nn.Module):
 
 
 # ---- evloc_jax/models/corr.py as it was ----
-def correlation_volume(fmap1: jax.Array, fmap2: jax.Array) -> jax.Array:
-    """fmap1 (B, h, w, C), fmap2 (B, h2, w2, C) -> (B, h, w, h2, w2) = <f1, f2> / sqrt(C)."""
-    c = fmap1.shape[-1]
-    return jnp.einsum("bhwc,bijc->bhwij", fmap1, fmap2) / math.sqrt(c)
-
-
-def _avg_pool_2x2(corr: jax.Array) -> jax.Array:
-    """Average 2x2 blocks over the last two axes (floor odd sizes, as avg_pool2d)."""
-    *lead, h, w = corr.shape
-    h2, w2 = h // 2, w // 2
-    c = corr[..., : 2 * h2, : 2 * w2].reshape(*lead, h2, 2, w2, 2)
-    return c.mean(axis=(-3, -1))
-
-
-def build_pyramid(corr: jax.Array, levels: int) -> tuple[jax.Array, ...]:
-    """corr (B, h, w, h2, w2) -> tuple of ``levels`` volumes, level l of size h2/2^l x w2/2^l."""
-    out = [corr]
-    for _ in range(levels - 1):
-        out.append(_avg_pool_2x2(out[-1]))
-    return tuple(out)
-
-
 def _lookup_level(corr: jax.Array, coords: jax.Array, radius: int) -> jax.Array:
     """corr (B, h, w, h2, w2), coords (B, h, w, 2) xy in this level's pixels -> (B, h, w, (2r+1)^2)."""
     b, h, w, h2, w2 = corr.shape
@@ -340,29 +239,7 @@ class UpdateBlock(nn.Module):
         return self.update(net, inp, corr, flow)
 
 
-# ---- evloc_jax/models/upsample.py as it was ----
-def convex_upsample(flow: jax.Array, mask: jax.Array, factor: int = 8) -> jax.Array:
-    """flow (B, h, w, 2) px at 1/8, mask (B, h, w, 9 * factor^2) -> flow (B, 8h, 8w, 2) px."""
-    b, h, w, c = flow.shape
-    if mask.shape != (b, h, w, 9 * factor * factor):
-        raise ValueError(f"mask must be {(b, h, w, 9 * factor * factor)}, got {mask.shape}")
-    weights = jax.nn.softmax(mask.reshape(b, h, w, 9, factor, factor), axis=3)
-    padded = jnp.pad(factor * flow, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    neigh = jnp.stack(
-        [padded[:, dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)], axis=3
-    )  # (B, h, w, 9, c)
-    up = jnp.einsum("bhwkij,bhwkc->bhiwjc", weights, neigh)
-    return up.reshape(b, factor * h, factor * w, c)
-
-
 # ---- evloc_jax/models/raft.py as it was (the network; initialisation is shared) ----
-def coords_grid(b: int, h: int, w: int) -> jax.Array:
-    """Pixel coordinates (B, h, w, 2) with [..., 0] = x (column) and [..., 1] = y (row)."""
-    ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32),
-                          indexing="ij")
-    return jnp.broadcast_to(jnp.stack([xs, ys], axis=-1), (b, h, w, 2))
-
-
 class RefinementStep(UpdateBlock):
     """One iteration, the body of the scan. carry (coords1, net); broadcast pyramid, inp, coords0.
 
@@ -393,28 +270,7 @@ class BaselineRAFT(nn.Module):
 
     config: RAFTConfig = RAFTConfig()
 
-    def check_inputs(self, depth, events) -> None:
-        cfg = self.config
-        if depth.ndim != 4 or depth.shape[-1] != 1:
-            raise ValueError(f"depth must be (B, H, W, 1), got shape {depth.shape}")
-        if events.ndim != 4 or events.shape[:3] != depth.shape[:3]:
-            raise ValueError(
-                f"events must be (B, H, W, C) with the depth's (B, H, W) = {depth.shape[:3]}, "
-                f"got shape {events.shape}")
-        if events.shape[-1] != cfg.event_channels:
-            raise ValueError(
-                f"events have {events.shape[-1]} channels but RAFTConfig.event_channels = "
-                f"{cfg.event_channels}: use the matching representation or change the config")
-        _, h, w, _ = depth.shape
-        if h % 8 or w % 8:
-            raise ValueError(f"H and W must be multiples of 8, got {h} x {w}: crop or pad the input")
-        need = 8 * 2 ** (cfg.corr_levels - 1)
-        if min(h, w) < need:
-            raise ValueError(f"H and W must be >= {need} for {cfg.corr_levels} correlation levels, "
-                             f"got {h} x {w}")
-        if cfg.oam and (h, w) != cfg.image_size:
-            raise ValueError(f"the OAM is built for image_size {cfg.image_size} but the input is "
-                             f"{h} x {w}: set RAFTConfig.image_size to the input size")
+    check_inputs = EventDepthRAFT.check_inputs
 
     @nn.compact
     def __call__(self, depth: jax.Array, events: jax.Array, *, iters: int | None = None,
