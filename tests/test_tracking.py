@@ -22,41 +22,87 @@ def screw(t, w=0.8, v=0.6):
 
 
 # ----------------------------------------------------------------------------- motion model
-def test_constant_velocity_prediction_hand_worked():
+def fit(times, poses, t_ref, **kw):
     from evloc_jax.tracking import motion
 
-    times = np.array([0.0, 0.05, 0.10, 0.15])
+    args = {"order": 1, "scale_m": 0.15, "scale_deg": 3.0, "loss": "tukey", **kw}
+    return motion.fit(times, poses, t_ref, **args)
+
+
+def test_fit_of_a_screw_is_exact_and_predicts_it():
+    times = np.arange(10) * 0.05
     poses = np.stack([screw(t) for t in times])
-    # the screw is a constant body twist: predicted exactly, from any span
-    for span in (0.05, 0.1, 0.15):
-        np.testing.assert_allclose(motion.predict(times, poses, 0.2, span), screw(0.2), atol=2e-6)
-    # a trajectory shorter than the span: no velocity yet, constant position
-    np.testing.assert_array_equal(motion.predict(times, poses, 0.2, 0.2), poses[-1])
-    np.testing.assert_allclose(motion.velocity(times, poses, 0.1), [0, 0, 0.8, 0.6, 0, 0], atol=2e-5)
-    # pure translation at 2 m/s along y: 0.1 m per 50 ms
-    line = np.stack([make_T(np.eye(3), [1.0, 2.0 * t, 0.5]) for t in times])
-    np.testing.assert_allclose(motion.predict(times, line, 0.25, 0.1)[:3, 3], [1.0, 0.5, 0.5], atol=1e-6)
-    # span 0 or a single pose: constant position
-    np.testing.assert_array_equal(motion.predict(times, line, 0.25, 0.0), line[-1])
-    np.testing.assert_array_equal(motion.predict(times[:1], line[:1], 0.25, 0.5), line[0])
-    # the span picks the pose at least span_s back: noise on the last pose spreads over it
-    noisy = poses.copy()
-    noisy[-1] = noisy[-1] @ make_T(np.eye(3), [0.01, 0, 0])
-    short = motion.predict(times, noisy, 0.2, 0.05)[:3, 3] - screw(0.2)[:3, 3]
-    long = motion.predict(times, noisy, 0.2, 0.15)[:3, 3] - screw(0.2)[:3, 3]
-    assert np.linalg.norm(short) == pytest.approx(0.02, abs=2e-4)  # the noise, twice
-    assert np.linalg.norm(long) == pytest.approx(0.01 * 4 / 3, abs=2e-4)
+    for order in (1, 2):
+        for loss in ("huber", "tukey"):
+            f = fit(times, poses, 0.45, order=order, loss=loss)
+            # a screw is a constant body twist: omega_z = 0.8 rad/s, nu_x = 0.6 m/s, no acceleration
+            np.testing.assert_allclose(f.xi, [0, 0, 0.8, 0.6, 0, 0], atol=2e-5)
+            np.testing.assert_allclose(f.alpha, 0, atol=2e-4)
+            np.testing.assert_allclose(f.T, screw(0.45), atol=2e-6)
+            np.testing.assert_allclose(f.pose(0.5), screw(0.5), atol=2e-6)
+            np.testing.assert_allclose(f.pose(0.0), screw(0.0), atol=2e-6)
+            np.testing.assert_allclose(f.weights, 1.0, atol=1e-6)
+    # the order is lowered to what the estimates carry: one pose is constant position
+    one = fit(times[:1], poses[:1], 0.3, order=2)
+    assert one.order == 0 and not one.xi.any()
+    np.testing.assert_array_equal(one.pose(1.0), poses[0])
 
 
-def test_blend_and_velocity_errors():
+def test_fit_against_a_least_squares_line_worked_by_hand():
+    # pure translations: the residual twists are the positions, the fit is a least-squares line.
+    # x = 0.5 t + n with n = (1, -1, -1, 1) cm at t = 0, 0.1, 0.2, 0.3 s: n is orthogonal to 1 and
+    # to t - 0.15, so the line through them is x = 0.5 t exactly
+    times = np.array([0.0, 0.1, 0.2, 0.3])
+    noise = 0.01 * np.array([1.0, -1.0, -1.0, 1.0])
+    poses = np.stack([make_T(np.eye(3), [0.5 * t + n, 1.0, -2.0]) for t, n in zip(times, noise)])
+    f = fit(times, poses, 0.3, order=1, loss="huber")
+    np.testing.assert_allclose(f.T[:3, 3], [0.15, 1.0, -2.0], atol=1e-6)
+    np.testing.assert_allclose(f.xi, [0, 0, 0, 0.5, 0, 0], atol=1e-5)
+    np.testing.assert_allclose(f.pose(0.4)[:3, 3], [0.2, 1.0, -2.0], atol=1e-6)
+    # order 0 is their mean, x = 0.075 (each within a scale: Huber weights them all 1)
+    np.testing.assert_allclose(fit(times, poses, 0.3, order=0, loss="huber").T[:3, 3],
+                               [0.075, 1.0, -2.0], atol=1e-6)
+    # a residual of 2 scales has half the weight with Huber, none with Tukey; 0.5 scales: 0.75^2
+    from evloc_jax.tracking.motion import robust_weights
+
+    np.testing.assert_allclose(robust_weights(np.array([0.5, 2.0]), "huber"), [1.0, 0.5])
+    np.testing.assert_allclose(robust_weights(np.array([0.5, 2.0]), "tukey"), [0.5625, 0.0])
+
+
+def test_fit_is_robust_to_one_wild_estimate():
     from evloc_jax.tracking import motion
 
-    a, b = screw(0.0), screw(1.0)
-    np.testing.assert_allclose(motion.blend(a, b, 0.5), screw(0.5), atol=2e-6)
-    np.testing.assert_array_equal(motion.blend(a, b, 1.0), b)
-    np.testing.assert_array_equal(motion.blend(a, b, 0.0), a)
-    with pytest.raises(ValueError, match="must increase"):
-        motion.velocity([0.1, 0.1], np.stack([a, b]), 0.5)
+    times = np.arange(12) * 0.05
+    truth = np.stack([screw(t) for t in times])
+    wild = truth.copy()
+    wild[7] = truth[7] @ make_T(rot_z(np.radians(15.0)), [0.8, -0.5, 0.3])  # 1 m and 15 deg off
+    start = motion.still(0.55, truth[-1])  # a start without the velocity: the fit finds it
+    tukey = fit(times, wild, 0.55, loss="tukey", start=start)
+    np.testing.assert_allclose(tukey.T, truth[-1], atol=2e-6)  # no say at all
+    assert tukey.weights[7] == 0.0 and np.all(np.delete(tukey.weights, 7) > 0.999)
+    huber = fit(times, wild, 0.55, loss="huber", start=start)
+    off = np.linalg.norm(huber.T[:3, 3] - truth[-1][:3, 3])
+    assert 1e-4 < off < 0.03 and huber.weights[7] < 0.2  # a bounded pull
+    # noise around the truth is averaged: the fit is closer than the single estimates
+    rng = np.random.default_rng(4)
+    noisy = np.stack([T @ make_T(rot_z(rng.normal(scale=0.02)), rng.normal(scale=0.05, size=3))
+                      for T in truth])
+    single = np.median(np.linalg.norm(noisy[:, :3, 3] - truth[:, :3, 3], axis=1))
+    smooth = fit(times, noisy, 0.55, loss="tukey")
+    assert np.linalg.norm(smooth.T[:3, 3] - truth[-1][:3, 3]) < 0.5 * single
+
+
+def test_fit_bad_arguments():
+    from evloc_jax.tracking import motion
+
+    times = np.array([0.0, 0.05])
+    poses = np.stack([screw(t) for t in times])
+    with pytest.raises(ValueError, match="order 3 must be 0, 1 or 2"):
+        fit(times, poses, 0.05, order=3)
+    with pytest.raises(ValueError, match="as many times as poses"):
+        fit(times[:1], poses, 0.05)
+    with pytest.raises(ValueError, match="unknown loss 'cauchy'"):
+        motion.robust_weights(np.ones(2), "cauchy")
 
 
 def test_se3_log_inverts_exp():
@@ -217,9 +263,14 @@ def test_track_section_is_checked_with_one_line_errors():
     from evloc_jax.config import config_from_dict
     from evloc_jax.tracking.config import TrackConfig
 
-    cfg = config_from_dict({"track": {"gain": 1.0, "lost_after": 3}}, "t.toml")
-    assert cfg.track == TrackConfig(gain=1.0, lost_after=3)
-    for bad, words in (({"gain": 0.0}, "track.gain = 0.0 must lie in (0, 1]"),
+    cfg = config_from_dict({"track": {"fit_loss": "huber", "lost_after": 3}}, "t.toml")
+    assert cfg.track == TrackConfig(fit_loss="huber", lost_after=3)
+    for bad, words in (({"fit_order": 3}, "track.fit_order = 3 must be 0"),
+                       ({"fit_loss": "cauchy"}, "track.fit_loss = 'cauchy' must be one of 'huber', 'tukey'"),
+                       ({"fit_order": 2, "fit_min_span_s": 0.6, "fit_span_s": 1.0},
+                        "times track.fit_order (2), at most track.fit_span_s (1.0 s)"),
+                       ({"fit_scale_m": 0.0}, "track.fit_scale_m = 0.0 must be > 0"),
+                       ({"fit_span_s": -1.0}, "track.fit_span_s = -1.0 must be > 0"),
                        ({"lost_after": 0}, "track.lost_after = 0 must be >= 1"),
                        ({"search_jump_m": 0.1}, "track.search_jump_m/_deg"),
                        ({"min_inliers": 2}, "track.min_inliers = 2 must be >= 4"),
@@ -272,7 +323,7 @@ def test_oracle_flight_is_lost_in_a_gap_and_recovers(flight):
     from evloc_jax.tracking.tracker import ground_truth, track
 
     root, name = flight
-    cfg = flight_config(lost_after=3, gain=1.0, min_inliers=20)
+    cfg = flight_config(lost_after=3, min_inliers=20)
     seq = M3EDSequence(root, name, window_us=cfg.data.window_us)
     predict = dense_oracle(cfg.data.max_depth)
     # no event from 0.55 s to 1.0 s: the windows ending at 0.65 .. 1.0 s are empty

@@ -12,16 +12,24 @@ from dataclasses import dataclass
 
 from evloc_jax.options import check
 
+LOSSES = ("huber", "tukey")  # the fit's robust losses (motion.robust_weights)
+
 
 @dataclass(frozen=True)
 class TrackConfig:
-    # motion model: constant velocity on SE(3), the body-frame twist between the output poses
-    # velocity_span_s apart (0: constant position; constant position too until the trajectory
-    # since the last acquisition is that long), applied over the time to the next window
-    velocity_span_s: float = 0.5  # validation
-    # share of an accepted correction that is applied (1: the estimate as it is; below 1 the
-    # output is pulled towards the prediction, a constant-gain filter on SE(3))
-    gain: float = 0.5  # validation
+    # the motion model (motion.py): a robust fit of a smooth motion to the accepted estimates of
+    # the last fit_span_s; the output pose is the fit's at the window, the next window starts
+    # from the fit's prediction
+    fit_span_s: float = 1.0  # validation
+    fit_order: int = 1  # validation; 0 constant pose, 1 constant velocity, 2 constant acceleration
+    # the order is lowered while the fitted estimates span less than order * fit_min_span_s
+    # (below fit_min_span_s a moving model gives the newest estimate itself)
+    fit_min_span_s: float = 0.3  # validation
+    fit_loss: str = "tukey"  # validation; one of LOSSES
+    # the residual of an estimate from the fit is measured in these scales (the Huber corner,
+    # the Tukey cut-off): |(rotation / fit_scale_deg, translation / fit_scale_m)|
+    fit_scale_m: float = 0.15  # validation
+    fit_scale_deg: float = 3.0  # validation
     # the gate: an estimate is accepted when all hold
     min_inliers: int = 200  # PnP inliers
     max_residual_px: float = 6.0  # median reprojection error of the PnP matches at the estimate
@@ -44,12 +52,17 @@ class TrackConfig:
     overlays: int = 4
 
     def __post_init__(self):
-        check(self.velocity_span_s >= 0, f"track.velocity_span_s = {self.velocity_span_s} must be "
-              ">= 0 s (0: constant position)")
-        check(0 < self.gain <= 1, f"track.gain = {self.gain} must lie in (0, 1]")
+        check(self.fit_span_s > 0, f"track.fit_span_s = {self.fit_span_s} must be > 0 s")
+        check(self.fit_order in (0, 1, 2), f"track.fit_order = {self.fit_order} must be 0 (constant "
+              "pose), 1 (constant velocity) or 2 (constant acceleration)")
+        check(0 <= self.fit_min_span_s and self.fit_order * self.fit_min_span_s <= self.fit_span_s,
+              f"track.fit_min_span_s = {self.fit_min_span_s} must be >= 0 s and, times "
+              f"track.fit_order ({self.fit_order}), at most track.fit_span_s ({self.fit_span_s} s)")
+        check(self.fit_loss in LOSSES, f"track.fit_loss = {self.fit_loss!r} must be one of "
+              + ", ".join(repr(x) for x in LOSSES))
         check(self.min_inliers >= 4, f"track.min_inliers = {self.min_inliers} must be >= 4 (PnP)")
-        for name in ("max_residual_px", "max_jump_m", "max_jump_deg", "search_jump_m",
-                     "search_jump_deg", "search_max_residual_px"):
+        for name in ("fit_scale_m", "fit_scale_deg", "max_residual_px", "max_jump_m",
+                     "max_jump_deg", "search_jump_m", "search_jump_deg", "search_max_residual_px"):
             check(getattr(self, name) > 0, f"track.{name} = {getattr(self, name)} must be > 0")
         check(self.search_jump_m >= self.max_jump_m and self.search_jump_deg >= self.max_jump_deg,
               f"track.search_jump_m/_deg ({self.search_jump_m}, {self.search_jump_deg}) must be at "

@@ -8,15 +8,18 @@
 
 For every window of the sequence (the events of ``data.window_us`` before each pose time, from
 the first whole window on), in time order:
-1. the pose is predicted from the trajectory so far (``motion.predict``: constant velocity on
-   SE(3)); the first window uses the initial pose;
+1. the pose is predicted by the motion model, a robust fit of a smooth motion to the accepted
+   estimates of the last ``track.fit_span_s`` (``motion.fit``: constant velocity on SE(3) by
+   default); the first window uses the initial pose, a lost track its last pose;
 2. the local map at the predicted pose (docs/method.md §2, from the global map, cropped with
    ``data.local_map_x/_y`` in the predicted LiDAR frame), less the points more than
    ``track.view_margin_px`` outside the image, goes into the one pipeline,
    ``pose.localize.localize_batch``, with the window's event frame (batch 1: the network
    compiles once);
 3. the gate (``gate.gate``) accepts the estimate or keeps the prediction; an accepted estimate
-   becomes the pose (moved ``track.gain`` of the way from the prediction once tracking).
+   joins the fit, which is fitted again, and the pose is the fit's at the window (the estimate
+   itself at an acquisition: the first accepted window, or the end of a loss, which starts the
+   fit afresh).
 
 States: "search" until the first accepted window, "track" after it, "lost" after
 ``track.lost_after`` windows in a row without an accepted estimate (a rejection, a window with no
@@ -45,7 +48,7 @@ from evloc_jax.tracking import motion
 # per-window record fields, in the CSV's column order
 FIELDS = ("frame", "pose_index", "t_s", "state", "status", "accepted", "reason", "reject", "lost",
           "events", "map_points", "matches", "inliers", "residual_px", "jump_cm", "jump_deg",
-          "t_err_cm", "r_err_deg", "pred_t_err_cm", "pred_r_err_deg", "est_t_err_cm",
+          "fit_weight", "fit_order", "t_err_cm", "r_err_deg", "pred_t_err_cm", "pred_r_err_deg", "est_t_err_cm",
           "est_r_err_deg", "seconds")
 SEARCH, TRACK, LOST = "search", "track", "lost"
 
@@ -213,6 +216,22 @@ def initial_pose(sequence, camera: str, index: int, *, T_init=None, init_perturb
     return T_true @ S
 
 
+def fit_motion(tc, times_s, poses, t_s: float, previous: motion.Fit) -> motion.Fit:
+    """The ``[track]`` section's fit (``motion.fit``) of the accepted estimates at ``t_s``,
+    started from the previous fit's prediction; its order lowered while the estimates span less
+    than ``order * track.fit_min_span_s``, and, for a moving model (order 1 or 2), the newest
+    estimate itself while they span less than ``fit_min_span_s`` (a constant pose fitted to a
+    moving camera would lag behind it by half the span)."""
+    span = times_s[-1] - times_s[0]
+    order = tc.fit_order
+    if tc.fit_min_span_s > 0:
+        order = min(order, int(span / tc.fit_min_span_s + 1e-9))
+    if order == 0 and tc.fit_order > 0:
+        return motion.still(t_s, poses[-1])
+    return motion.fit(times_s, np.stack(poses), t_s, order=order, scale_m=tc.fit_scale_m,
+                      scale_deg=tc.fit_scale_deg, loss=tc.fit_loss, start=previous)
+
+
 def _errors(T_est, T_gt) -> tuple[float, float]:
     if T_gt is None:
         return float("nan"), float("nan")
@@ -278,7 +297,7 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
     times, poses = [], []
     losses, overlays = [], []
     state, misses, loss = SEARCH, 0, None
-    segment = 0  # the velocity is taken from the poses since the last acquisition only
+    fit_t, fit_T, model = [], [], None  # the accepted estimates since the acquisition, their fit
     start = time.perf_counter()
     bar = tqdm(total=len(indices), disable=not progress, desc=f"track {sequence.name}",
                unit="frame", dynamic_ncols=True)
@@ -289,8 +308,8 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
             t_s = (ts[i] - ts[0]) / 1e6
             # while lost the motion model is not trusted: the search starts where the track was
             # lost (constant position), not where a stale velocity would carry it
-            T_pred = T0 if k == 0 else motion.predict(times[segment:], poses[segment:], t_s,
-                                                      0.0 if state == LOST else tc.velocity_span_s)
+            T_pred = (T0 if k == 0 else poses[-1].copy() if state == LOST or model is None
+                      else model.pose(t_s))
             frame, n_events = frames(int(ts[i]))
             points = in_view(local_map(T_pred), frames.intrinsics, h, w, tc.view_margin_px)
             T_gt = None if gt is None else gt[i]
@@ -309,10 +328,19 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
                                    residual_px=res, jump_m=jump_m, jump_deg=jump_deg,
                                    searching=searching)
             T_est = T_pred @ np.linalg.inv(S)
+            weight = float("nan")
             if decision.accepted:
-                T = T_est if searching else motion.blend(T_pred, T_est, tc.gain)
-                if searching:  # an acquisition: the poses before it say nothing of the motion
-                    segment = k
+                if searching:  # an acquisition: the fit starts afresh at the estimate
+                    fit_t, fit_T = [t_s], [T_est]
+                    model = motion.still(t_s, T_est)
+                else:
+                    fit_t.append(t_s)
+                    fit_T.append(T_est)
+                    keep = [j for j, t in enumerate(fit_t) if t > t_s - tc.fit_span_s + 1e-9]
+                    fit_t, fit_T = [fit_t[j] for j in keep], [fit_T[j] for j in keep]
+                    model = fit_motion(tc, fit_t, fit_T, t_s, model)
+                T = model.pose(t_s)
+                weight = float(model.weights[-1])
                 if state == LOST and loss is not None:
                     loss["recovered_s"] = t_s
                     say(f"recovered at {t_s:.2f} s, after {t_s - loss['lost_s']:.2f} s lost")
@@ -337,7 +365,7 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
             values = (k, int(i), t_s, SEARCH if searching else TRACK,
                       out.status[0], decision.accepted, decision.reason, decision.kind, state == LOST, n_events,
                       len(points), int(out.matches[0]), int(out.inliers[0]), res, 100 * jump_m,
-                      jump_deg, e_t, e_r, p_t, p_r, x_t, x_r, time.perf_counter() - t0)
+                      jump_deg, weight, -1 if model is None else model.order, e_t, e_r, p_t, p_r, x_t, x_r, time.perf_counter() - t0)
             for name, v in zip(FIELDS, values):
                 rows[name].append(v)
             if k in picks:
