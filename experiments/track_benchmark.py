@@ -2,13 +2,15 @@
 localisation from fixed perturbations (docs/tracking.md).
 
     python -m experiments.track_benchmark --data data/tracking --out runs/track_benchmark
-    python -m experiments.track_benchmark --data data/tracking --validation --set track.gain=1.0
+    python -m experiments.track_benchmark --data data/tracking --validation --set track.fit_span_s=0.5
 
 The flights are simulated once into ``--data`` (kept when their files exist) with the shipped
 checkpoint's camera (the ``"small"`` preset, left camera only), from simulator seeds that no
 training, validation or test scene of the shipped checkpoint used (those are 0..59, 60, 100, 101,
 1000..1239, 2024; experiments/synthetic_data.py): ``VALIDATION`` (every [track] threshold is
-chosen there) and ``TEST`` (held out; evaluated once per candidate). Per test flight:
+chosen there) and ``TEST`` (held out; evaluated once per candidate). Per flight (``--validation``:
+the validation flights, the same parts but the 2x speed, which is simulated for the test flights
+only):
 
 - *tracking*: ``tracking.track`` over every window from the fixed start perturbation (the first
   row of the flight's perturbation draw, within +-5 deg, +-0.5 m, |z| <= 0.1 m);
@@ -39,7 +41,6 @@ from evloc_jax.data.synthetic import splits
 VALIDATION = {s.name: s.seed for s in splits.scenes("small", "track_val")}
 TEST = {s.name: s.seed for s in splits.scenes("small", "track_test")}
 SECONDS = 10.0  # each simulated flight
-VALIDATION_SECONDS = 6.0  # the validation runs track the first 6 s of each validation flight
 FAST_SPEED = 1.0  # m/s: twice the small preset's 0.5 m/s
 FAST_SECONDS = 5.0
 PER_FRAME_STRIDE = 4  # per-frame localisation of every 4th window (the medians of ~50 windows)
@@ -168,11 +169,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ckpt", default=str(CKPT), help="checkpoint (default: the shipped one)")
     p.add_argument("--config", default=None, help="experiment TOML (default: the checkpoint's)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
-                   help="config override, e.g. track.gain=1.0")
+                   help="config override, e.g. track.fit_span_s=0.5")
     p.add_argument("--validation", action="store_true",
-                   help="track the validation flights only (the choices of the [track] section)")
+                   help="the validation flights (the choices of the [track] section), not the test flights")
     p.add_argument("--only", default="track,per_frame,dropped,fast",
-                   help="parts of the test run: track, per_frame, dropped, fast")
+                   help="parts of the run: track, per_frame, dropped, fast (not with --validation)")
     p.add_argument("--flights", default=None, help="comma-separated flight names (default: all)")
     p.add_argument("--simulate-only", action="store_true",
                    help="only simulate the flights into --data (validation, test, 2x speed)")
@@ -190,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.combine:
         merged: dict = {"flights": {}, "seconds": 0.0, "combined_from": a.combine.split(",")}
         for folder in a.combine.split(","):
-            part = json.loads((Path(folder) / "results.json").read_text())
+            name = "results.json" if (Path(folder) / "results.json").exists() else "validation.json"
+            part = json.loads((Path(folder) / name).read_text())
             merged.setdefault("config", part["config"])
             merged["seconds"] += part["seconds"]
             for name, entry in part["flights"].items():
@@ -241,17 +243,6 @@ def main(argv: list[str] | None = None) -> int:
         entry = {"seed": seed, "start_perturbation": params[0].tolist()}
         print(f"{name} (seed {seed}): start {np.round(params[0][:3], 3).tolist()} m, "
               f"{np.round(np.degrees(params[0][3:]), 2).tolist()} deg", flush=True)
-        if a.validation:  # the first VALIDATION_SECONDS of each validation flight
-            if "track" in parts:
-                entry["track"] = run_track(predict, search, seq, cfg, params[0], out, name,
-                                           t_start_s=t0, t_end_s=t0 + VALIDATION_SECONDS)
-            if "per_frame" in parts:
-                idx = np.flatnonzero((seq.ts - seq.ts[0]) / 1e6 <= t0 + VALIDATION_SECONDS + 1e-9)
-                idx = idx[MARGIN:][::PER_FRAME_STRIDE]
-                entry["per_frame"] = per_frame(predict, seq, cfg, idx, params[:len(idx)])
-                _print_per_frame(entry["per_frame"])
-            results["flights"][name] = entry
-            continue
         if "track" in parts:
             entry["track"] = run_track(predict, search, seq, cfg, params[0], out, name, t_start_s=t0)
         if "per_frame" in parts:
@@ -266,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
                                          f"{name}_dropped", t_start_s=gap_s[0] - DROP_LEAD_S,
                                          t_end_s=gap_s[1] + DROP_TAIL_S, drop_us=[gap])
             entry["dropped"]["gap_s"] = gap_s
-        if "fast" in parts:
+        if "fast" in parts and not a.validation:
             fast = open_seq(flight_name(name, True))
             fp = perturbations(seed, fast.num_poses)
             entry["fast_track"] = run_track(predict, search, fast, cfg, fp[0], out,
