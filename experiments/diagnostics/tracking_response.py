@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+SECONDS = 6.0  # the first 6 s of each flight
 OFFSETS = (  # name, (tx, ty, tz m, rx, ry, rz deg)
     ("none", (0, 0, 0, 0, 0, 0)),
     ("tx +20 cm", (0.2, 0, 0, 0, 0, 0)),
@@ -47,7 +48,7 @@ def main(argv=None) -> int:
     from evloc_jax.pose.localize import localize_batch, network_predictor
     from evloc_jax.tracking.tracker import EventFrames, LocalMaps, ground_truth, in_view
     from evloc_jax.weights import load_model, resolve_config
-    from experiments.track_benchmark import CKPT, MARGIN, VALIDATION, VALIDATION_SECONDS
+    from experiments.track_benchmark import CKPT, MARGIN, VALIDATION
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="data/tracking")
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
         frames, maps, gt = EventFrames(seq, "left", d, ()), LocalMaps(seq, "left", d), ground_truth(seq)
         h, w = frames.crop
         rel = (seq.ts - seq.ts[0]) / 1e6
-        idx = np.flatnonzero(rel <= rel[MARGIN] + VALIDATION_SECONDS + 1e-9)[MARGIN:][::a.stride]
+        idx = np.flatnonzero(rel <= rel[MARGIN] + SECONDS + 1e-9)[MARGIN:][::a.stride]
         for i in idx:
             ev = frames(int(seq.ts[i]))[0]
             row = []
