@@ -353,6 +353,38 @@ def test_oracle_flight_is_lost_in_a_gap_and_recovers(flight):
     np.testing.assert_allclose(result.T_gt, ground_truth(seq)[f["pose_index"]])
 
 
+def test_oracle_flight_rejects_an_outlier_of_the_fit(flight):
+    from evloc_jax.data.m3ed import M3EDSequence
+    from evloc_jax.tracking.tracker import track
+
+    root, name = flight
+    cfg = flight_config(min_inliers=20)
+    seq = M3EDSequence(root, name, window_us=cfg.data.window_us)
+    oracle = dense_oracle(cfg.data.max_depth)
+    # the flow of window 12 (t = 0.7 s) leads to a camera 20 cm off the truth along its x axis:
+    # a clean PnP solution 20 cm from a prediction near the truth, inside the gate's 25 cm, but
+    # more than the fit's 15 cm scale away from the line of the other estimates (Tukey: weight 0)
+    D = make_T(np.eye(3), [0.2, 0.0, 0.0])
+    calls = []
+
+    def predict(inputs):
+        calls.append(1)
+        if len(calls) == 13:  # one pass per window (search_passes = localize.passes = 1)
+            inputs = {**inputs, "perturbation": np.linalg.inv(D)[None] @ inputs["perturbation"]}
+        return oracle(inputs)
+
+    result = track(predict, seq, cfg, init_perturbation=(0.1, -0.1, 0.02, 0.02, -0.02, 0.03),
+                   progress=False, log=lambda s: None)
+    f = result.frames
+    assert len(calls) == len(f["frame"]) and result.times_s[12] == pytest.approx(0.7)
+    assert f["est_t_err_cm"][12] > 18.0 and f["jump_cm"][12] < 25.0  # the gate passes it
+    assert not f["accepted"][12] and f["reject"][12] == "fit" and f["fit_weight"][12] == 0.0
+    assert str(f["reason"][12]).startswith("an outlier of the fit")
+    assert f["t_err_cm"][12] < 4.0  # the pose is the fit's, not the outlier
+    assert np.delete(f["accepted"], 12).all() and not result.losses
+    assert np.max(f["t_err_cm"]) < 4.0 and np.max(f["r_err_deg"]) < 1.0
+
+
 def run_cli(args, capsys):
     from evloc_jax.cli import main
 

@@ -22,7 +22,9 @@ from evloc_jax.tracking.motion import rotation_deg
 class Decision(NamedTuple):
     accepted: bool
     reason: str  # "accepted", or the first test that failed, with its numbers
-    kind: str  # "" when accepted, else "not localised: <why>", "inliers", "residual" or "jump"
+    # "" when accepted, else "not localised: <why>", "inliers", "residual" or "jump" (and "fit":
+    # the tracker's rejection of an estimate that passed here but is an outlier of the motion fit)
+    kind: str
 
 
 def gate(cfg, *, status: str, inliers: int, residual_px: float, jump_m: float, jump_deg: float,

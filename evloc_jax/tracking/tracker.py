@@ -10,23 +10,25 @@ For every window of the sequence (the events of ``data.window_us`` before each p
 the first whole window on), in time order:
 1. the pose is predicted by the motion model, a robust fit of a smooth motion to the accepted
    estimates of the last ``track.fit_span_s`` (``motion.fit``: constant velocity on SE(3) by
-   default); the first window uses the initial pose, a lost track its last pose;
+   default), also while lost (the fit's motion goes on); before the first acquisition the
+   initial pose;
 2. the local map at the predicted pose (docs/method.md §2, from the global map, cropped with
    ``data.local_map_x/_y`` in the predicted LiDAR frame), less the points more than
    ``track.view_margin_px`` outside the image, goes into the one pipeline,
    ``pose.localize.localize_batch``, with the window's event frame (batch 1: the network
    compiles once);
-3. the gate (``gate.gate``) accepts the estimate or keeps the prediction; an accepted estimate
-   joins the fit, which is fitted again, and the pose is the fit's at the window (the estimate
-   itself at an acquisition: the first accepted window, or the end of a loss, which starts the
-   fit afresh).
+3. the gate (``gate.gate``) passes the estimate or not; a passed estimate joins the fit, which is
+   fitted again (the first one starts it), and is accepted unless the fit gives it no weight (an
+   outlier of the fit: reason "fit"); the pose is the fit's at the window.
 
 States: "search" until the first accepted window, "track" after it, "lost" after
-``track.lost_after`` windows in a row without an accepted estimate (a rejection, a window with no
-event or no map point in view). While searching or lost the window is localised with the wider
-search (``track.search_passes`` flow + PnP passes and ``track.search_iters`` RAFT iterations, the
-predictor ``predict_search``) and gated with the wider jump limits; the next accepted estimate
-ends a loss, and the loss is reported (``TrackResult.losses``).
+``track.lost_after`` windows in a row without an accepted estimate (a rejection, an outlier of
+the fit, a window with no event or no map point in view). While searching or lost the window is
+localised with the wider search (``track.search_passes`` flow + PnP passes and
+``track.search_iters`` RAFT iterations, the predictor ``predict_search``) and gated with the
+wider jump limits; the next accepted estimate ends a loss, and the loss is reported
+(``TrackResult.losses``). The fit is never restarted: estimates older than ``fit_span_s`` leave
+it, so after a real loss the estimates of the recovered track take it over within that time.
 
 The pose convention is docs/method.md §5: the pipeline's S maps points of the predicted camera
 into the estimated camera, so the estimated camera pose is ``T_map_pred @ inv(S)``. Errors are
@@ -297,7 +299,7 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
     times, poses = [], []
     losses, overlays = [], []
     state, misses, loss = SEARCH, 0, None
-    fit_t, fit_T, model = [], [], None  # the accepted estimates since the acquisition, their fit
+    fit_t, fit_T, model = [], [], None  # the gate's passed estimates of the last fit_span_s, their fit
     start = time.perf_counter()
     bar = tqdm(total=len(indices), disable=not progress, desc=f"track {sequence.name}",
                unit="frame", dynamic_ncols=True)
@@ -306,10 +308,9 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
         for k, i in enumerate(indices):
             t0 = time.perf_counter()
             t_s = (ts[i] - ts[0]) / 1e6
-            # while lost the motion model is not trusted: the search starts where the track was
-            # lost (constant position), not where a stale velocity would carry it
-            T_pred = (T0 if k == 0 else poses[-1].copy() if state == LOST or model is None
-                      else model.pose(t_s))
+            # the fit's prediction, also while lost (the motion goes on); before the first
+            # acquisition the initial pose
+            T_pred = T0 if model is None else model.pose(t_s)
             frame, n_events = frames(int(ts[i]))
             points = in_view(local_map(T_pred), frames.intrinsics, h, w, tc.view_margin_px)
             T_gt = None if gt is None else gt[i]
@@ -329,8 +330,8 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
                                    searching=searching)
             T_est = T_pred @ np.linalg.inv(S)
             weight = float("nan")
-            if decision.accepted:
-                if searching:  # an acquisition: the fit starts afresh at the estimate
+            if decision.accepted:  # the estimate joins the fit
+                if model is None:  # the first acquisition starts the fit
                     fit_t, fit_T = [t_s], [T_est]
                     model = motion.still(t_s, T_est)
                 else:
@@ -339,15 +340,21 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
                     keep = [j for j, t in enumerate(fit_t) if t > t_s - tc.fit_span_s + 1e-9]
                     fit_t, fit_T = [fit_t[j] for j in keep], [fit_T[j] for j in keep]
                     model = fit_motion(tc, fit_t, fit_T, t_s, model)
-                T = model.pose(t_s)
                 weight = float(model.weights[-1])
+                if weight <= 0.0:  # an outlier of the fit: kept in it, but no evidence of the pose
+                    r = motion.relative(model.pose(t_s), T_est)
+                    decision = gating.Decision(
+                        False, f"an outlier of the fit ({100 * np.linalg.norm(r[:3, 3]):.1f} cm, "
+                        f"{motion.rotation_deg(r[:3, :3]):.2f} deg from it)", "fit")
+            if decision.accepted:
+                T = model.pose(t_s)
                 if state == LOST and loss is not None:
                     loss["recovered_s"] = t_s
                     say(f"recovered at {t_s:.2f} s, after {t_s - loss['lost_s']:.2f} s lost")
                     loss = None
                 state, misses = TRACK, 0
             else:
-                T = T_pred
+                T = T_pred if model is None else model.pose(t_s)
                 misses += 1
                 if state == TRACK and misses >= tc.lost_after:
                     state = LOST
