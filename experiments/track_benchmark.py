@@ -175,6 +175,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default="track,per_frame,dropped,fast",
                    help="parts of the run: track, per_frame, dropped, fast (not with --validation)")
     p.add_argument("--flights", default=None, help="comma-separated flight names (default: all)")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="track and localise per frame only the first SECONDS of each flight (from "
+                        "its first tracked window; the validation runs use 6); the tracking and "
+                        "per-frame parts only")
     p.add_argument("--simulate-only", action="store_true",
                    help="only simulate the flights into --data (validation, test, 2x speed)")
     p.add_argument("--combine", default=None, metavar="DIR,DIR",
@@ -182,6 +186,11 @@ def main(argv: list[str] | None = None) -> int:
                         "into --out and print the table")
     a = p.parse_args(argv)
     parts = set(a.only.split(","))
+    if a.seconds is not None and not a.seconds > 0:
+        p.error(f"--seconds {a.seconds}: give a positive number of seconds")
+    if a.seconds is not None and parts - {"track", "per_frame"}:
+        p.error("--seconds: with --only track,per_frame (the 300 ms gap and the 2x speed flights "
+                "have their own spans)")
     unknown_parts = parts - {"track", "per_frame", "dropped", "fast"}
     if unknown_parts:
         p.error(f"--only: unknown part(s) {sorted(unknown_parts)}; choose from track, per_frame, dropped, fast")
@@ -243,10 +252,15 @@ def main(argv: list[str] | None = None) -> int:
         entry = {"seed": seed, "start_perturbation": params[0].tolist()}
         print(f"{name} (seed {seed}): start {np.round(params[0][:3], 3).tolist()} m, "
               f"{np.round(np.degrees(params[0][3:]), 2).tolist()} deg", flush=True)
+        t_end = None if a.seconds is None else t0 + a.seconds
         if "track" in parts:
-            entry["track"] = run_track(predict, search, seq, cfg, params[0], out, name, t_start_s=t0)
+            entry["track"] = run_track(predict, search, seq, cfg, params[0], out, name, t_start_s=t0,
+                                       t_end_s=t_end)
         if "per_frame" in parts:
-            idx = np.arange(MARGIN, n)[::PER_FRAME_STRIDE]
+            idx = np.arange(MARGIN, n)
+            if t_end is not None:
+                idx = idx[(seq.ts[idx] - seq.ts[0]) / 1e6 <= t_end + 1e-9]
+            idx = idx[::PER_FRAME_STRIDE]
             entry["per_frame"] = per_frame(predict, seq, cfg, idx, params[:len(idx)])
             _print_per_frame(entry["per_frame"])
         if "dropped" in parts:
