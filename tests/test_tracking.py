@@ -358,7 +358,7 @@ def test_oracle_flight_rejects_an_outlier_of_the_fit(flight):
     from evloc_jax.tracking.tracker import track
 
     root, name = flight
-    cfg = flight_config(min_inliers=20)
+    cfg = flight_config(min_inliers=20, fit_loss="tukey", fit_scale_m=0.15, fit_scale_deg=3.0)
     seq = M3EDSequence(root, name, window_us=cfg.data.window_us)
     oracle = dense_oracle(cfg.data.max_depth)
     # the flow of window 12 (t = 0.7 s) leads to a camera 20 cm off the truth along its x axis:

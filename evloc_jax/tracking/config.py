@@ -20,16 +20,16 @@ class TrackConfig:
     # the motion model (motion.py): a robust fit of a smooth motion to the accepted estimates of
     # the last fit_span_s; the output pose is the fit's at the window, the next window starts
     # from the fit's prediction
-    fit_span_s: float = 1.0  # validation
-    fit_order: int = 1  # validation; 0 constant pose, 1 constant velocity, 2 constant acceleration
+    fit_span_s: float = 1.0  # validation (0.5 s lost a flight)
+    fit_order: int = 1  # 0 constant pose, 1 constant velocity, 2 constant acceleration (not compared)
     # the order is lowered while the fitted estimates span less than order * fit_min_span_s
     # (below fit_min_span_s a moving model gives the newest estimate itself)
-    fit_min_span_s: float = 0.3  # validation
-    fit_loss: str = "tukey"  # validation; one of LOSSES
+    fit_min_span_s: float = 0.3  # not compared
+    fit_loss: str = "tukey"  # validation (against huber); one of LOSSES
     # the residual of an estimate from the fit is measured in these scales (the Huber corner,
     # the Tukey cut-off): |(rotation / fit_scale_deg, translation / fit_scale_m)|
-    fit_scale_m: float = 0.15  # validation
-    fit_scale_deg: float = 3.0  # validation
+    fit_scale_m: float = 0.3  # validation (against 0.15 m / 3 deg, and 0.08 m / 1.5 deg with huber)
+    fit_scale_deg: float = 6.0  # validation
     # the gate: an estimate is accepted when all hold
     min_inliers: int = 200  # PnP inliers
     max_residual_px: float = 6.0  # median reprojection error of the PnP matches at the estimate
