@@ -3,6 +3,7 @@ localisation from fixed perturbations (docs/tracking.md).
 
     python -m experiments.track_benchmark --data data/tracking --out runs/track_benchmark
     python -m experiments.track_benchmark --data data/tracking --validation --set track.fit_span_s=0.5
+    python -m experiments.track_benchmark --validation --seconds 6 --only track,per_frame  # short
 
 The flights are simulated once into ``--data`` (kept when their files exist) with the shipped
 checkpoint's camera (the ``"small"`` preset, left camera only), from simulator seeds that no

@@ -1,7 +1,7 @@
 """Tracking a flight: continuous localisation along a trajectory (docs/tracking.md).
 
   config      TrackConfig, the [track] section
-  motion      the prediction: constant velocity on SE(3); the constant-gain blend
+  motion      the motion model: a robust fit of a constant pose, velocity or acceleration on SE(3)
   gate        accepting or rejecting a window's estimate
   tracker     ``track``: the loop over the windows of one sequence, through pose.localize
   trajectory  TUM files; metrics: ATE and RPE; report: summary and files; plots: its figures
