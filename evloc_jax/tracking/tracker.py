@@ -372,7 +372,8 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
             values = (k, int(i), t_s, SEARCH if searching else TRACK,
                       out.status[0], decision.accepted, decision.reason, decision.kind, state == LOST, n_events,
                       len(points), int(out.matches[0]), int(out.inliers[0]), res, 100 * jump_m,
-                      jump_deg, weight, -1 if model is None else model.order, e_t, e_r, p_t, p_r, x_t, x_r, time.perf_counter() - t0)
+                      jump_deg, weight, -1 if model is None else model.order, e_t, e_r, p_t, p_r, x_t, x_r,
+                      time.perf_counter() - t0)
             for name, v in zip(FIELDS, values):
                 rows[name].append(v)
             if k in picks:

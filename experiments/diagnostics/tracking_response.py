@@ -17,7 +17,6 @@ one window from different starts agree is the correlation printed last.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import numpy as np
