@@ -2,8 +2,8 @@
 
 A frozen copy of the parts of evloc_jax.models (convolution, encoders, lookup, update block,
 network) that the lookup, GRU, encoder and memory changes of docs/models.md ("Speed") replaced;
-the parts those changes left alone (norms, the correlation volume and its pyramid on 5-D
-volumes, the convex upsampling, input checks) are the package's own, so the benchmark
+the parts those changes left alone (norms, the correlation volume, its pyramid and its lookup
+on 5-D volumes, the convex upsampling, input checks) are the package's own, so the benchmark
 can measure the old and new implementations side by side in one process, and the tests can check
 that the new one gives the old one's values and gradients. ``BaselineRAFT(config)`` has exactly
 the parameter tree of ``EventDepthRAFT(config)``; the OAM is the package's own (unchanged by
@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from evloc_jax.models.config import RAFTConfig
-from evloc_jax.models.corr import build_pyramid, correlation_volume
+from evloc_jax.models.corr import build_pyramid, correlation_volume, lookup  # the 5-D path
 from evloc_jax.models.encoders import norm_layer
 from evloc_jax.models.layers import _conv, _normal, _pair, _uniform  # unchanged helpers
 from evloc_jax.models.oam import OffsetHead, warp_features
@@ -141,34 +141,6 @@ class BasicEncoder(nn.Module):
             # nn.Dropout2d: whole channels are dropped (mask broadcast over H and W)
             x = nn.Dropout(self.dropout, broadcast_dims=(1, 2))(x, deterministic=not train)
         return x
-
-
-# ---- evloc_jax/models/corr.py as it was ----
-def _lookup_level(corr: jax.Array, coords: jax.Array, radius: int) -> jax.Array:
-    """corr (B, h, w, h2, w2), coords (B, h, w, 2) xy in this level's pixels -> (B, h, w, (2r+1)^2)."""
-    b, h, w, h2, w2 = corr.shape
-    x, y = coords[..., 0], coords[..., 1]
-    x0, y0 = jnp.floor(x), jnp.floor(y)
-    fx, fy = (x - x0)[..., None, None], (y - y0)[..., None, None]
-    offs = jnp.arange(-radius, radius + 2)  # 2r+2 integer positions cover all bilinear corners
-    xs = x0.astype(jnp.int32)[..., None] + offs  # (B, h, w, 2r+2)
-    ys = y0.astype(jnp.int32)[..., None] + offs
-    valid = ((ys >= 0) & (ys < h2))[..., :, None] & ((xs >= 0) & (xs < w2))[..., None, :]
-    idx = jnp.clip(ys, 0, h2 - 1)[..., :, None] * w2 + jnp.clip(xs, 0, w2 - 1)[..., None, :]
-    n = 2 * radius + 2
-    win = jnp.take_along_axis(corr.reshape(b, h, w, h2 * w2), idx.reshape(b, h, w, n * n), axis=-1)
-    win = jnp.where(valid, win.reshape(b, h, w, n, n), 0.0)  # [y index, x index]
-    rows = win[..., :-1, :] * (1.0 - fy) + win[..., 1:, :] * fy  # (.., 2r+1 y, 2r+2 x)
-    val = rows[..., :-1] * (1.0 - fx) + rows[..., 1:] * fx  # (.., 2r+1 y, 2r+1 x)
-    k = 2 * radius + 1
-    return jnp.swapaxes(val, -1, -2).reshape(b, h, w, k * k)  # channel = x_offset * k + y_offset
-
-
-def lookup(pyramid: tuple[jax.Array, ...], coords: jax.Array, radius: int) -> jax.Array:
-    """Sample every level around coords (B, h, w, 2) [x, y] -> (B, h, w, levels * (2r+1)^2)."""
-    return jnp.concatenate(
-        [_lookup_level(c, coords / (2**i), radius) for i, c in enumerate(pyramid)], axis=-1
-    )
 
 
 # ---- evloc_jax/models/update.py as it was ----

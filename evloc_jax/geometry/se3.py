@@ -167,6 +167,14 @@ def transform_points(T, X):
     return jnp.einsum("...ij,...nj->...ni", T[..., :3, :3], X) + T[..., None, :3, 3]
 
 
+def _hat(w):
+    """``w (..., 3)`` -> the skew-symmetric ``(..., 3, 3)`` with ``_hat(w) @ v = w x v``."""
+    zero = jnp.zeros_like(w[..., 0])
+    return jnp.stack([jnp.stack([zero, -w[..., 2], w[..., 1]], -1),
+                      jnp.stack([w[..., 2], zero, -w[..., 0]], -1),
+                      jnp.stack([-w[..., 1], w[..., 0], zero], -1)], -2)
+
+
 @jax.jit
 def se3_exp(xi):
     """Exponential map of a twist ``xi (..., 6)`` = (omega rad, nu m) -> ``(..., 4, 4)``:
@@ -181,10 +189,7 @@ def se3_exp(xi):
     a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)  # sin(t) / t
     b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / t2)  # (1 - cos t) / t^2
     c = jnp.where(small, 1.0 / 6.0 - theta2 / 120.0, (theta - jnp.sin(theta)) / (t2 * theta))
-    zero = jnp.zeros_like(w[..., 0])
-    K = jnp.stack([jnp.stack([zero, -w[..., 2], w[..., 1]], -1),
-                   jnp.stack([w[..., 2], zero, -w[..., 0]], -1),
-                   jnp.stack([-w[..., 1], w[..., 0], zero], -1)], -2)
+    K = _hat(w)
     eye = jnp.eye(3, dtype=xi.dtype)
     KK = K @ K
     R = eye + a * K + b * KK
@@ -212,10 +217,7 @@ def se3_log(T):
     # theta / (2 sin theta), with its series near 0
     k = jnp.where(small, 0.5 + theta ** 2 / 12.0, safe / (2.0 * jnp.where(small, 1.0, jnp.sin(safe))))
     w = k[..., None] * vee
-    zero = jnp.zeros_like(w[..., 0])
-    K = jnp.stack([jnp.stack([zero, -w[..., 2], w[..., 1]], -1),
-                   jnp.stack([w[..., 2], zero, -w[..., 0]], -1),
-                   jnp.stack([-w[..., 1], w[..., 0], zero], -1)], -2)
+    K = _hat(w)
     # V^-1 = I - K / 2 + (1 / theta^2 - (1 + cos theta) / (2 theta sin theta)) K^2
     d = jnp.where(small, 1.0 / 12.0 + theta ** 2 / 720.0,
                   1.0 / safe ** 2 - (1.0 + jnp.cos(safe)) / (2.0 * safe * jnp.where(small, 1.0, jnp.sin(safe))))

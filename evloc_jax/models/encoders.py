@@ -17,7 +17,6 @@ import jax
 from evloc_jax.models.layers import BatchNorm, Conv2d, instance_norm
 
 NORMS = ("instance", "batch")
-_CUSTOM_GRAD = True  # layers.conv2d's backward (False: XLA's own; a switch for comparisons)
 
 
 def norm_layer(kind: str, name: str):
@@ -39,12 +38,12 @@ class ResidualBlock(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         init = "kaiming_out"
-        y = Conv2d(self.features, 3, self.stride, 1, init, _CUSTOM_GRAD, name="conv1")(x)
+        y = Conv2d(self.features, 3, self.stride, 1, init, name="conv1")(x)
         y = nn.relu(norm_layer(self.norm, "norm1")(y, train))
-        y = Conv2d(self.features, 3, 1, 1, init, _CUSTOM_GRAD, name="conv2")(y)
+        y = Conv2d(self.features, 3, 1, 1, init, name="conv2")(y)
         y = nn.relu(norm_layer(self.norm, "norm2")(y, train))
         if self.stride != 1:
-            x = Conv2d(self.features, 1, self.stride, 0, init, _CUSTOM_GRAD, name="downsample_0")(x)
+            x = Conv2d(self.features, 1, self.stride, 0, init, name="downsample_0")(x)
             x = norm_layer(self.norm, "norm3")(x, train)
         return nn.relu(x + y)
 
@@ -60,12 +59,12 @@ class BasicEncoder(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         w2, w4, w8 = self.widths
-        x = Conv2d(w2, 7, 2, 3, "kaiming_out", _CUSTOM_GRAD, name="conv1")(x)
+        x = Conv2d(w2, 7, 2, 3, "kaiming_out", name="conv1")(x)
         x = nn.relu(norm_layer(self.norm, "norm1")(x, train))
         for i, (dim, stride) in enumerate(((w2, 1), (w4, 2), (w8, 2)), start=1):
             x = ResidualBlock(dim, stride, self.norm, name=f"layer{i}_0")(x, train)
             x = ResidualBlock(dim, 1, self.norm, name=f"layer{i}_1")(x, train)
-        x = Conv2d(self.out_dim, 1, 1, 0, "kaiming_out", _CUSTOM_GRAD, name="conv2")(x)
+        x = Conv2d(self.out_dim, 1, 1, 0, "kaiming_out", name="conv2")(x)
         if self.dropout > 0.0:
             # nn.Dropout2d: whole channels are dropped (mask broadcast over H and W)
             x = nn.Dropout(self.dropout, broadcast_dims=(1, 2))(x, deterministic=not train)

@@ -165,7 +165,6 @@ class Conv2d(nn.Module):
     stride: int = 1
     padding: int | Sequence[int] = 0
     weight_init: str = "torch"  # "torch" | "kaiming_out"
-    custom_grad: bool = True  # the backward of ``conv2d`` (False: XLA's own)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -175,10 +174,7 @@ class Conv2d(nn.Module):
         kinit, binit = _conv_init(self.features, kh, kw, cin, self.weight_init)
         kernel = self.param("kernel", kinit, (kh, kw, cin, self.features))
         bias = self.param("bias", binit, (self.features,))
-        if self.custom_grad:
-            y = conv2d(x, kernel, self.stride, (ph, pw))
-        else:
-            y = _conv(x, kernel, self.stride, (ph, pw))
+        y = conv2d(x, kernel, self.stride, (ph, pw))
         return checkpoint_name(y + bias, CONV_OUT)
 
 

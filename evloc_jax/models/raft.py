@@ -75,18 +75,12 @@ def _iterate(block, carry, pyramid, ctx, coords0, *, radius, upsample=True):
     return (coords1, net), (flow_up, flow_low)
 
 
-# What the scan body keeps for the backward pass when RAFTConfig.remat is off: "convs" (the
-# convolution outputs), "all" (everything, no rematerialisation) or "nothing"; a private switch
-# for experiments/bench_model.py's comparisons (docs/models.md, "Speed").
-_SCAN_SAVES = "convs"
-
-
 def _save_conv_outputs(remat: bool):
-    """The rematerialisation policy: save convolution outputs, or (``remat``) nothing."""
-    mode = "nothing" if remat else _SCAN_SAVES
-    return {"convs": jax.checkpoint_policies.save_only_these_names(CONV_OUT),
-            "all": jax.checkpoint_policies.everything_saveable,
-            "nothing": jax.checkpoint_policies.nothing_saveable}[mode]
+    """What a rematerialised part keeps for the backward pass: the convolution outputs, or
+    (``remat``) nothing."""
+    if remat:
+        return jax.checkpoint_policies.nothing_saveable
+    return jax.checkpoint_policies.save_only_these_names(CONV_OUT)
 
 
 class EventDepthRAFT(nn.Module):
@@ -136,8 +130,7 @@ class EventDepthRAFT(nn.Module):
         events = 2.0 * events.astype(jnp.float32) - 1.0
 
         widths = cfg.encoder_widths
-        policy = jax.checkpoint_policies.save_only_these_names(CONV_OUT)
-        encoder = nn.remat(BasicEncoder, static_argnums=(2,), policy=policy)
+        encoder = nn.remat(BasicEncoder, static_argnums=(2,), policy=_save_conv_outputs(False))
         fmap1 = encoder(cfg.feature_dim, "instance", cfg.dropout, widths, name="fnet_lidar")(depth, train)
         fmap2 = encoder(cfg.feature_dim, "instance", cfg.dropout, widths, name="fnet_event")(events, train)
         with jax.named_scope("corr_volume"):
