@@ -57,12 +57,12 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from evloc_jax.data.files import write_json
 from experiments.bench_events import synthetic_events
 from experiments.bench_model import Case, experiment_config
 
@@ -343,20 +343,6 @@ RUNNERS = {**dict.fromkeys(NETWORK_CASES, network_case), **dict.fromkeys(EVENT_C
 
 
 # ----------------------------------------------------------------------------- output
-def write_json(path: Path, data: dict) -> None:
-    """``data`` as JSON at ``path``: a temporary file beside it, then renamed over it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def fmt_rate(rate: float, unit: str) -> str:
     if unit == "events/s":
         return f"{rate / 1e6:.3g} M events/s"
@@ -432,6 +418,7 @@ def main(argv=None) -> int:
 
     dev = jax.devices()[0]
     out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     results = {
         "format": 1, "tiny": args.tiny, "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "device": {"kind": dev.device_kind, "platform": dev.platform, "count": jax.device_count(),
@@ -462,7 +449,7 @@ def main(argv=None) -> int:
             gc.collect()
         results["cases"].append(row)
         results["elapsed_s"] = time.perf_counter() - start
-        write_json(out, results)
+        write_json(out, results, indent=1)  # atomic: a run cut short keeps the finished cases
     print(table(results), flush=True)
     log(f"done: {out} ({failed} failed)", start)
     return 1 if failed else 0
