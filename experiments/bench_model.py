@@ -21,9 +21,13 @@ network (6,308,704 parameters), and at the synthetic configs' crops and networks
 Per case and implementation: compile time (``lower().compile()``); the median step time over
 ``--rounds`` rounds that alternate between the implementations (after one warm-up call each), so
 that both see the same load on a shared machine; XLA's own memory count of the compiled step
-(``compiled.memory_analysis()``: arguments + outputs + temporaries - aliased, "XLA GB"); and the
+(``compiled.memory_analysis()``: arguments + outputs + temporaries - aliased, "XLA GB"); the
 peak resident memory of a fresh subprocess that compiles and runs the case once (its VmHWM,
-"RSS GB": includes the Python/JAX runtime, ~0.3 GB, and the compiler). A case whose XLA
+"RSS GB": includes the Python/JAX runtime, ~0.45 GB, and the compiler), and the same process's
+peak while the compiled step runs ("step RSS GB": the heap the compiler freed returned to the
+system and VmHWM restarted after compilation; the runtime included, the compiler not: what a
+long training run holds); and the convolution and matrix-product work of one call counted from
+its jaxpr (experiments.flops, "GFLOP") over the step time ("GFLOP/s"). A case whose XLA
 count exceeds ``--max-gb`` is compiled but not run (its memory is reported, its time is not).
 Ratios are baseline / new (> 1: new is faster / leaner).
 """
@@ -148,6 +152,12 @@ class Case:
         self.compiled = None
         self.cpu_times = []
 
+    def flops(self) -> int:
+        """Convolution and matrix-product FLOPs of one call (experiments.flops)."""
+        from experiments.flops import count_flops
+
+        return count_flops(self.fn, *self.args)
+
     def compile(self) -> float:
         t0 = time.perf_counter()
         self.compiled = self.fn.lower(*self.args).compile()
@@ -190,17 +200,40 @@ def peak_rss() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
 
 
+def reset_peak_rss() -> bool:
+    """Return the heap's free pages to the system (glibc ``malloc_trim``) and restart VmHWM at
+    the present resident size (``/proc/self/clear_refs``); False where either is missing."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+        Path("/proc/self/clear_refs").write_text("5")
+    except (OSError, AttributeError):
+        return False
+    return True
+
+
 def child(case: str, impl: str, remat: bool, max_gb: float) -> dict:
-    """Compile and run one case once in this (fresh) process; its peak RSS and XLA count."""
+    """Compile and run one case once in this (fresh) process: its peak RSS over both ("rss"),
+    the peak while the compiled step runs ("step_rss": after compilation, the freed heap
+    returned and the peak restarted; None where that cannot be done) and XLA's count."""
     c = Case(case, impl, remat)
     compile_s = c.compile()
     xla = c.xla_bytes()
     ran = xla["peak"] <= max_gb * 2**30
+    step_rss = None
     if ran:
+        rss = peak_rss()
+        reset = reset_peak_rss()
         c.run()
-    rss = peak_rss()
+        step_rss = peak_rss() if reset else None
+        rss = max(rss, peak_rss())
+    else:
+        rss = peak_rss()
     return {"case": case, "impl": impl, "compile_s": compile_s, "xla": xla, "ran": ran,
-            "rss": rss}
+            "rss": rss, "step_rss": step_rss}
 
 
 def measure_memory(case, impl, remat, max_gb) -> dict:
@@ -252,22 +285,23 @@ def main(argv=None) -> int:
 
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__},"
           f" remat={args.remat}, rounds={args.rounds}, {os.cpu_count()} CPUs", flush=True)
-    print("| case | impl | compile s | step s | RSS GB | XLA GB | time ratio | RSS ratio |"
-          " XLA ratio |")
-    print("|---|---|---|---|---|---|---|---|---|", flush=True)
+    print("| case | impl | compile s | step s | GFLOP | GFLOP/s | RSS GB | step RSS GB | XLA GB |"
+          " time ratio | RSS ratio | step RSS ratio | XLA ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|", flush=True)
     rows = []
     for case in cases:
         mem = {}
         if not args.no_rss:
             for impl in impls:
                 mem[impl] = measure_memory(case, impl, args.remat, args.max_gb)
-        built, times, compile_s, xla = {}, {}, {}, {}
+        built, times, compile_s, xla, flops = {}, {}, {}, {}, {}
         variables = None
         for impl in impls:
             c = Case(case, impl, args.remat, variables)
             variables = c.variables
             compile_s[impl] = c.compile()
             xla[impl] = c.xla_bytes()
+            flops[impl] = c.flops()
             if xla[impl]["peak"] <= args.max_gb * 2**30:
                 c.run()  # warm-up
                 built[impl], times[impl] = c, []
@@ -279,15 +313,20 @@ def main(argv=None) -> int:
             t = statistics.median(times[impl]) if times.get(impl) else None
             m = mem.get(impl, {})
             rss = m.get("rss") if m.get("ran") else None
+            step_rss = m.get("step_rss") if m.get("ran") else None
             row = {"case": case, "impl": impl, "compile_s": compile_s[impl], "step_s": t,
-                   "times": times.get(impl), "rss": rss, "xla": xla[impl],
-                   "error": m.get("error")}
+                   "times": times.get(impl), "flops": flops[impl], "rss": rss,
+                   "step_rss": step_rss, "xla": xla[impl], "error": m.get("error")}
             rows.append(row)
             tb = statistics.median(times[base]) if times.get(base) else None
-            rb = (mem.get(base, {}).get("rss") if mem.get(base, {}).get("ran") else None)
+            ran = mem.get(base, {}).get("ran")
+            rb = mem[base].get("rss") if ran else None
+            sb = mem[base].get("step_rss") if ran else None
+            rate = "-" if t is None else f"{flops[impl] / 1e9 / t:.0f}"
             print(f"| {case} | {impl} | {compile_s[impl]:.1f} | "
-                  f"{'not run' if t is None else f'{t:.3f}'} | {gb(rss)} | "
-                  f"{gb(xla[impl]['peak'])} | {ratio(tb, t)} | {ratio(rb, rss)} | "
+                  f"{'not run' if t is None else f'{t:.3f}'} | {flops[impl] / 1e9:.1f} | {rate} | "
+                  f"{gb(rss)} | {gb(step_rss)} | {gb(xla[impl]['peak'])} | {ratio(tb, t)} | "
+                  f"{ratio(rb, rss)} | {ratio(sb, step_rss)} | "
                   f"{ratio(xla[base]['peak'], xla[impl]['peak'])} |", flush=True)
         del built
     if args.json:

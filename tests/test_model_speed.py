@@ -111,3 +111,43 @@ def test_last_flow_alone_equals_the_last_of_all(oam):
     np.testing.assert_allclose(last.flow_low, every.flow_low, rtol=1e-6, atol=1e-6)
     if oam:
         np.testing.assert_allclose(last.aux, every.aux, rtol=1e-6, atol=1e-7)
+
+
+def test_flop_count_of_a_convolution_in_a_scan_and_its_gradient():
+    """experiments.flops against the count worked by hand: a 3 x 3 convolution 4 -> 5 channels
+    at 6 x 7 (stride 1, padded) in a scan of length 3, then a (6 x 7 x 5) . (5 x 2) product."""
+    from experiments.flops import count_flops
+
+    def f(x, k, m):
+        y, _ = lax.scan(lambda c, _: (conv2d(c, k, 1, (1, 1)), None), x, None, length=3)
+        return jnp.sum(y @ m)
+
+    x = jnp.ones((1, 6, 7, 4))
+    k, m = jnp.ones((3, 3, 4, 4)) * 0.1, jnp.ones((4, 2))
+    conv = 2 * (6 * 7 * 4) * 9 * 4  # output elements x taps x input channels, multiply + add
+    dot = 2 * (6 * 7 * 2) * 4
+    assert count_flops(f, x, k, m) == 3 * conv + dot
+    # the gradient: the forward, then per iteration the input gradient (a convolution with the
+    # flipped kernel, the same work) and the kernel gradient (9 taps of a (4 x 42) . (42 x 4)
+    # product: the same work again), and the product's two gradients
+    grads = jax.grad(f, argnums=(1, 2))
+    assert count_flops(grads, x, k, m) == 3 * conv + dot + 3 * 2 * conv + 2 * dot
+
+
+def test_operations_of_a_step_with_their_counts_and_standalone_times():
+    """experiments.flops.arithmetic_ops finds the scan's convolution once per iteration and the
+    product once; standalone_seconds times each alone (positive, finite)."""
+    from experiments.flops import arithmetic_ops, standalone_seconds
+
+    def f(x, k, m):
+        y, _ = lax.scan(lambda c, _: (conv2d(c, k, 1, (1, 1)), None), x, None, length=3)
+        return jnp.sum(y @ m)
+
+    args = jnp.ones((1, 6, 7, 4)), jnp.ones((3, 3, 4, 4)), jnp.ones((4, 2))
+    ops = arithmetic_ops(jax.make_jaxpr(f)(*args).jaxpr)
+    by_kind = sorted((eqn.primitive.name, n, flops) for n, flops, eqn in ops.values())
+    assert by_kind == [("conv_general_dilated", 3, 2 * 6 * 7 * 4 * 9 * 4),
+                       ("dot_general", 1, 2 * 6 * 7 * 2 * 4)]
+    for _, _, eqn in ops.values():
+        seconds = standalone_seconds(eqn, rounds=1, repeats=2)
+        assert 0 < seconds < 10
