@@ -20,7 +20,10 @@ hash, the camera, the figures); a network the ledger already holds for that came
 unless ``--again`` (recorded as a repeat): the test scenes are looked at once per candidate, and
 every choice is made on validation (``experiments.tune_on_validation``).
 ``--legacy`` evaluates the two scenes of the earlier rounds with their committed perturbation
-files instead (the figures of docs/results.md before the 24-scene test split; no ledger entry).
+files instead (the figures of docs/results.md before the 24-scene test split; no ledger entry);
+``--validation`` the camera's validation scenes (4 per camera, each with its own seed), the same
+tables, no ledger entry: e.g. the small camera's network on the large camera's scenes,
+``--camera large --validation --ckpt evloc_jax/assets/demo_small.pth --set "data.crop=[256, 320]"``.
 """
 
 from __future__ import annotations
@@ -97,6 +100,9 @@ def main(argv=None) -> int:
                    "evaluated from (default <workdir>/demo_small.pth)")
     p.add_argument("--out", default="runs/synthetic_benchmark", help="results folder")
     p.add_argument("--legacy", action="store_true", help="the two scenes of the earlier rounds")
+    p.add_argument("--validation", action="store_true",
+                   help="the camera's validation scenes instead (where choices are made; no ledger "
+                        "entry, exit status 0)")
     p.add_argument("--again", action="store_true",
                    help="evaluate a network the test ledger already holds (recorded as a repeat)")
     p.add_argument("--limit", type=int, help="only the first N samples of each scene (smoke test; "
@@ -115,8 +121,11 @@ def main(argv=None) -> int:
 
     config = experiment_config(a.ckpt, a.config)
     cfg = load_config(config, [f"data.root='{a.data}'", *a.overrides])
-    names = list(TEST_SEQUENCES) if a.legacy else [s.name for s in splits.scenes(a.camera, "test")]
-    record = not (a.legacy or a.limit)
+    if a.legacy and a.validation:
+        p.error("--legacy and --validation: choose one set of scenes")
+    names = (list(TEST_SEQUENCES) if a.legacy else
+             [s.name for s in splits.scenes(a.camera, "val" if a.validation else "test")])
+    record = not (a.legacy or a.limit or a.validation)
     if a.ckpt is not None:
         check_ledger(a.ckpt, a.camera, record and not a.again)
     if a.ckpt is None:
@@ -131,7 +140,8 @@ def main(argv=None) -> int:
                                Path(config)))
     digest = check_ledger(ckpt, a.camera, record and not a.again)
     model, variables = load_model(ckpt, cfg)
-    out = Path(a.out) / (("legacy" if a.legacy else a.camera) + f"_{digest}")
+    out = Path(a.out) / (("legacy" if a.legacy else f"val_{a.camera}" if a.validation else a.camera)
+                         + f"_{digest}")
     t0 = time.time()
     results, records, summary = evaluate_sequences(cfg, model, variables, names, out, overlays=1,
                                                    limit=a.limit, legacy=a.legacy)
@@ -167,7 +177,7 @@ def main(argv=None) -> int:
                                 for k in ("translation", "rotation", "outliers", "samples")}
         files.append_line(LEDGER, json.dumps(entry, sort_keys=True))
         print(f"recorded in {LEDGER}")
-    return 0 if passed else 1
+    return 0 if passed or a.validation else 1
 
 
 if __name__ == "__main__":

@@ -183,3 +183,30 @@ def test_the_benchmark_evaluates_a_network_once_per_camera(tmp_path, monkeypatch
     with pytest.raises(SystemExit, match="already holds"):  # refused before any simulation
         bench.main(["--data", str(tmp_path / "data"), "--ckpt", str(a)])
     assert not (tmp_path / "data").exists()
+
+
+def test_the_benchmark_validation_scenes_are_not_recorded(tmp_path, monkeypatch):
+    """--validation reads the camera's validation scenes and never touches the test ledger, even
+    for weights the ledger already holds; --legacy with it is refused."""
+    import json
+
+    from evloc_jax.data.synthetic import splits
+    from experiments import synthetic_benchmark as bench
+
+    a = tmp_path / "a.pth"
+    a.write_bytes(b"weights a")
+    ledger = tmp_path / "ledger.jsonl"
+    ledger.write_text(json.dumps({"camera": "large", "weights_sha256": bench.weights_hash(a)}) + "\n")
+    monkeypatch.setattr(bench, "LEDGER", ledger)
+    simulated = []
+    monkeypatch.setattr("experiments.synthetic_data.simulate",
+                        lambda out, names, overrides=None: simulated.append(list(names)))
+    monkeypatch.setattr("evloc_jax.weights.load_model",
+                        lambda ckpt, cfg: (_ for _ in ()).throw(RuntimeError("stop after the checks")))
+    with pytest.raises(RuntimeError, match="stop after the checks"):
+        bench.main(["--data", str(tmp_path / "data"), "--camera", "large", "--validation",
+                    "--ckpt", str(a)])
+    assert simulated == [[s.name for s in splits.scenes("large", "val")]]
+    assert len(ledger.read_text().splitlines()) == 1
+    with pytest.raises(SystemExit):
+        bench.main(["--legacy", "--validation", "--ckpt", str(a)])

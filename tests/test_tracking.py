@@ -502,3 +502,32 @@ def test_track_bad_inputs_are_one_line_each_and_write_nothing(flight, tiny_ckpt,
     assert blocker.read_text() == "a file"
 
     assert not out.exists()  # nothing written by any of them
+
+
+def test_prediction_holds_after_coast_s_while_lost(flight):
+    """The gap flight of the test above: with ``coast_s`` 0.1 s the prediction follows the fit for
+    0.1 s past the last accepted window (0.6 s), then holds that pose through the gap; unbounded
+    (``inf``) it moves on with the camera. Both find the flight again after the gap."""
+    from evloc_jax.data.m3ed import M3EDSequence
+    from evloc_jax.tracking.tracker import track
+
+    root, name = flight
+    runs = {}
+    for coast in (0.1, float("inf")):
+        cfg = flight_config(lost_after=3, min_inliers=20, coast_s=coast)
+        seq = M3EDSequence(root, name, window_us=cfg.data.window_us)
+        runs[coast] = track(dense_oracle(cfg.data.max_depth), seq, cfg,
+                            init_perturbation=(0.2, -0.15, 0.05, 0.04, -0.03, 0.05),
+                            drop_us=[(550_000, 1_000_000)], progress=False, log=lambda s: None)
+    held, moving = runs[0.1], runs[float("inf")]
+    t = held.times_s
+    gap = (t > 0.7 + 1e-6) & (t <= 1.0 + 1e-6)
+    at_coast = int(np.flatnonzero(np.isclose(t, 0.7))[0])
+    assert not held.frames["accepted"][gap].any()
+    for T in held.T_est[gap]:  # the pose reached at 0.6 + 0.1 s, held
+        np.testing.assert_allclose(T, held.T_est[at_coast], atol=1e-9)
+    steps = np.linalg.norm(np.diff(moving.T_est[gap][:, :3, 3], axis=0), axis=1)
+    assert np.all(steps > 1e-3)  # unbounded: the prediction moves on, window by window
+    np.testing.assert_allclose(moving.T_est[t <= 0.7 + 1e-6], held.T_est[t <= 0.7 + 1e-6], atol=1e-9)
+    for result in (held, moving):
+        assert len(result.losses) == 1 and result.losses[0]["recovered_s"] == pytest.approx(1.05)

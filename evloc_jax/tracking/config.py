@@ -25,6 +25,9 @@ class TrackConfig:
     # the order is lowered while the fitted estimates span less than order * fit_min_span_s
     # (below fit_min_span_s a moving model gives the newest estimate itself)
     fit_min_span_s: float = 0.3  # not compared
+    # the prediction follows the fit's motion for this long past the newest estimate in the fit
+    # (a gap of events does not stop the camera), then holds the pose it reached (inf: never)
+    coast_s: float = 0.5  # validation (against inf)
     fit_loss: str = "tukey"  # validation (against huber); one of LOSSES
     # the residual of an estimate from the fit is measured in these scales (the Huber corner,
     # the Tukey cut-off): |(rotation / fit_scale_deg, translation / fit_scale_m)|
@@ -58,6 +61,8 @@ class TrackConfig:
         check(0 <= self.fit_min_span_s and self.fit_order * self.fit_min_span_s <= self.fit_span_s,
               f"track.fit_min_span_s = {self.fit_min_span_s} must be >= 0 s and, times "
               f"track.fit_order ({self.fit_order}), at most track.fit_span_s ({self.fit_span_s} s)")
+        check(self.coast_s >= 0, f"track.coast_s = {self.coast_s} must be >= 0 s (inf: the "
+              "prediction follows the fit without a bound)")
         check(self.fit_loss in LOSSES, f"track.fit_loss = {self.fit_loss!r} must be one of "
               + ", ".join(repr(x) for x in LOSSES))
         check(self.min_inliers >= 4, f"track.min_inliers = {self.min_inliers} must be >= 4 (PnP)")

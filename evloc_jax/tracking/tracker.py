@@ -10,7 +10,8 @@ For every window of the sequence (the events of ``data.window_us`` before each p
 the first whole window on), in time order:
 1. the pose is predicted by the motion model, a robust fit of a smooth motion to the accepted
    estimates of the last ``track.fit_span_s`` (``motion.fit``: constant velocity on SE(3) by
-   default), also while lost (the fit's motion goes on); before the first acquisition the
+   default), also while lost (the fit's motion goes on for ``track.coast_s`` past the newest
+   estimate in the fit, then the pose it reached holds); before the first acquisition the
    initial pose;
 2. the local map at the predicted pose (docs/method.md §2, from the global map, cropped with
    ``data.local_map_x/_y`` in the predicted LiDAR frame), less the points more than
@@ -19,7 +20,8 @@ the first whole window on), in time order:
    compiles once);
 3. the gate (``gate.gate``) passes the estimate or not; a passed estimate joins the fit, which is
    fitted again (the first one starts it), and is accepted unless the fit gives it no weight (an
-   outlier of the fit: reason "fit"); the pose is the fit's at the window.
+   outlier of the fit: reason "fit"); the pose is the fit's at the window (held after
+   ``coast_s`` like the prediction).
 
 States: "search" until the first accepted window, "track" after it, "lost" after
 ``track.lost_after`` windows in a row without an accepted estimate (a rejection, an outlier of
@@ -308,9 +310,10 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
         for k, i in enumerate(indices):
             t0 = time.perf_counter()
             t_s = (ts[i] - ts[0]) / 1e6
-            # the fit's prediction, also while lost (the motion goes on); before the first
-            # acquisition the initial pose
-            T_pred = T0 if model is None else model.pose(t_s)
+            # the fit's prediction, also while lost (the motion goes on for track.coast_s past
+            # the newest estimate in the fit, then holds); before the first acquisition the
+            # initial pose
+            T_pred = T0 if model is None else model.pose(min(t_s, fit_t[-1] + tc.coast_s))
             frame, n_events = frames(int(ts[i]))
             points = in_view(local_map(T_pred), frames.intrinsics, h, w, tc.view_margin_px)
             T_gt = None if gt is None else gt[i]
@@ -354,7 +357,8 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
                     loss = None
                 state, misses = TRACK, 0
             else:
-                T = T_pred if model is None else model.pose(t_s)
+                # the fit's pose (refitted when the estimate joined it), held after coast_s
+                T = T_pred if model is None else model.pose(min(t_s, fit_t[-1] + tc.coast_s))
                 misses += 1
                 if state == TRACK and misses >= tc.lost_after:
                     state = LOST
