@@ -3,13 +3,22 @@ catches an upward import, a sideways one, a room on no layer and a cycle."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
+from conftest import REPO_ROOT
 from evloc_jax import layers
 
 
-def test_the_package_imports_only_go_down(capsys):
-    assert layers.main() == 0, capsys.readouterr().out
-    out = capsys.readouterr().out
-    assert "imports only go down, no cycle" in out and " pose " in out
+def test_the_package_imports_only_go_down():
+    """``python -m evloc_jax.layers`` as it is run by hand, in a process of its own: CPython 3.11
+    counts the AST builder's recursion once per interpreter, so a parse in another thread of the
+    test session (an import in a checkpoint writer's thread) can fail this one's with "AST
+    constructor recursion depth mismatch" (python/cpython#106905)."""
+    res = subprocess.run([sys.executable, "-m", "evloc_jax.layers"], cwd=REPO_ROOT, text=True,
+                         capture_output=True, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "imports only go down, no cycle" in res.stdout and " pose " in res.stdout
 
 
 def test_the_check_finds_upward_sideways_unknown_and_cyclic_imports():
