@@ -12,8 +12,8 @@ jaxpr, before XLA removes unused results (a hand-written backward's input gradie
 that needs none is counted: the encoders' first convolutions, well under 1 % of a training
 step). Elementwise work, reductions and gathers are not counted: on these networks they are
 memory-bound and small beside the convolutions, so the count over the step's time is the
-throughput of its arithmetic. XLA's own
-``cost_analysis()`` counts a loop body once, which undercounts RAFT's iterations.
+throughput of its arithmetic. XLA's own ``cost_analysis()`` counts a loop body once, which
+undercounts RAFT's iterations.
 """
 
 from __future__ import annotations

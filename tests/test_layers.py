@@ -13,7 +13,7 @@ from evloc_jax import layers
 def test_the_package_imports_only_go_down():
     """``python -m evloc_jax.layers`` as it is run by hand, in a process of its own: CPython 3.11
     counts the AST builder's recursion once per interpreter, so a parse in another thread of the
-    test session (an import in a checkpoint writer's thread) can fail this one's with "AST
+    pytest process (an import in a checkpoint writer's thread) can fail this one's with "AST
     constructor recursion depth mismatch" (python/cpython#106905)."""
     res = subprocess.run([sys.executable, "-m", "evloc_jax.layers"], cwd=REPO_ROOT, text=True,
                          capture_output=True, timeout=120)

@@ -236,6 +236,12 @@ def fit_motion(tc, times_s, poses, t_s: float, previous: motion.Fit) -> motion.F
                       scale_deg=tc.fit_scale_deg, loss=tc.fit_loss, start=previous)
 
 
+def held_pose(model: motion.Fit, fit_times_s, t_s: float, coast_s: float) -> np.ndarray:
+    """The fit's pose (4, 4) at ``t_s``, or at ``coast_s`` past the newest fitted estimate
+    (``fit_times_s[-1]``, s) when ``t_s`` is later: the prediction holds after that."""
+    return model.pose(min(t_s, fit_times_s[-1] + coast_s))
+
+
 def _errors(T_est, T_gt) -> tuple[float, float]:
     if T_gt is None:
         return float("nan"), float("nan")
@@ -313,7 +319,7 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
             # the fit's prediction, also while lost (the motion goes on for track.coast_s past
             # the newest estimate in the fit, then holds); before the first acquisition the
             # initial pose
-            T_pred = T0 if model is None else model.pose(min(t_s, fit_t[-1] + tc.coast_s))
+            T_pred = T0 if model is None else held_pose(model, fit_t, t_s, tc.coast_s)
             frame, n_events = frames(int(ts[i]))
             points = in_view(local_map(T_pred), frames.intrinsics, h, w, tc.view_margin_px)
             T_gt = None if gt is None else gt[i]
@@ -358,7 +364,7 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
                 state, misses = TRACK, 0
             else:
                 # the fit's pose (refitted when the estimate joined it), held after coast_s
-                T = T_pred if model is None else model.pose(min(t_s, fit_t[-1] + tc.coast_s))
+                T = T_pred if model is None else held_pose(model, fit_t, t_s, tc.coast_s)
                 misses += 1
                 if state == TRACK and misses >= tc.lost_after:
                     state = LOST
