@@ -117,10 +117,13 @@ class EventDepthRAFT(nn.Module):
 
     @nn.compact
     def __call__(self, depth: jax.Array, events: jax.Array, *, iters: int | None = None,
-                 train: bool = False, every_iteration: bool = True) -> RAFTOutput:
+                 train: bool = False, every_iteration: bool = True,
+                 flow_init: jax.Array | None = None) -> RAFTOutput:
         """``every_iteration=False`` upsamples only the last iteration's flow (``flow_up`` is then
         (1, B, H, W, 2), the same values as the last of all): what inference needs, ~17 % of
-        the update block's work less per iteration (docs/models.md, "Speed")."""
+        the update block's work less per iteration (docs/models.md, "Speed"). ``flow_init``
+        (B, H/8, W/8, 2), in pixels of the 1/8 grid: the flow the iterations start from (zero
+        when None), e.g. a coarser estimate."""
         cfg = self.config
         iters = cfg.iters if iters is None else int(iters)
         if iters < 1:
@@ -143,13 +146,19 @@ class EventDepthRAFT(nn.Module):
 
         b, h, w, _ = fmap1.shape
         coords0 = coords_grid(b, h, w)
+        coords_start = coords0
+        if flow_init is not None:
+            if flow_init.shape != coords0.shape:
+                raise ValueError(f"flow_init must be (B, H/8, W/8, 2) = {coords0.shape}, got "
+                                 f"{flow_init.shape}")
+            coords_start = coords0 + flow_init.astype(coords0.dtype)
         block = UpdateBlock(cfg.hidden_dim, cfg.context_dim, name="update_block")
         gru_ctx = block.context(inp)  # the context's share of the GRU gates, once
         body = functools.partial(_iterate, radius=cfg.corr_radius, upsample=every_iteration)
         body = nn.remat(body, prevent_cse=False, policy=_save_conv_outputs(cfg.remat))
         scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
                        in_axes=(nn.broadcast, nn.broadcast, nn.broadcast), length=iters)
-        (coords1, net), flows = scan(block, (coords0, net), pyramid, gru_ctx, coords0)
+        (coords1, net), flows = scan(block, (coords_start, net), pyramid, gru_ctx, coords0)
         if every_iteration:
             flow_up, flow_low = flows
         else:  # the last iteration's mask, from its hidden state, as the scan would have made it
