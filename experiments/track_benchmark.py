@@ -41,9 +41,7 @@ from evloc_jax.data.synthetic import splits
 # the flights and their simulator seeds: data.synthetic.splits (disjoint from every other scene)
 VALIDATION = {s.name: s.seed for s in splits.scenes("small", "track_val")}
 TEST = {s.name: s.seed for s in splits.scenes("small", "track_test")}
-SECONDS = 10.0  # each simulated flight
-FAST_SPEED = 1.0  # m/s: twice the small preset's 0.5 m/s
-FAST_SECONDS = 5.0
+FAST_SECONDS = 5.0  # tracked of each 2x faster flight (1 m/s; data.synthetic.splits)
 PER_FRAME_STRIDE = 4  # per-frame localisation of every 4th window (the medians of ~50 windows)
 DROP_MS = 300
 DROP_LEAD_S = 2.0
@@ -58,18 +56,17 @@ def flight_name(name: str, fast: bool) -> str:
 
 
 def simulate(data: Path, flights: dict, fast: bool = False) -> None:
+    """Simulate the flights (their ``_fast`` variants) missing from ``data``, as
+    ``data.synthetic.splits`` defines them."""
     from evloc_jax.data.synthetic import simulate_sequence
-    from evloc_jax.data.synthetic.presets import simulation_config
 
     for name, seed in flights.items():
         full = flight_name(name, fast)
         if all((data / f"{full}{s}").exists() for s in ("_data.h5", "_pose_gt.h5", "_global.pcd")):
             continue
-        overrides = {"duration": SECONDS, "right_camera": False}
-        if fast:
-            overrides["speed"] = FAST_SPEED
+        scene = splits.scene(full)
         t0 = time.time()
-        simulate_sequence(data, full, simulation_config("small", overrides), seed)
+        simulate_sequence(data, full, scene.config(), scene.seed)
         print(f"simulated {full} (seed {seed}{', 2x speed' if fast else ''}) in "
               f"{time.time() - t0:.0f} s", flush=True)
 

@@ -70,9 +70,10 @@ SCENES: dict[str, dict[str, list[Scene]]] = {
         "demo": [Scene("demo_heldout", 2024, 2.0, False, "small")],
         # whole flights for the tracker (experiments.track_benchmark): every [track] setting is
         # chosen on track_val, track_test is held out; the 2x faster variants fly the same rooms
+        # (10 s simulated, the benchmark tracks their first 5 s)
         "track_val": _many("track_val", range(5000, 5006), 10.0, False, "small"),
         "track_test": _many("track_test", range(5100, 5104), 10.0, False, "small"),
-        "track_test_fast": [Scene(f"track_test_{k}_fast", 5100 + k, 5.0, False, "small",
+        "track_test_fast": [Scene(f"track_test_{k}_fast", 5100 + k, 10.0, False, "small",
                                   (("speed", 1.0),)) for k in range(4)],
     },
     "large": {
