@@ -38,50 +38,48 @@ def small_forward(v, d, e):
     return _FORWARD["f"](v, d, e)
 
 
+def unrolled(v, depth, events, iters, init=None):
+    """The network written as a python loop over separately applied parts: (flow_up, flow_low)
+    of each iteration, started at c0 (+ ``init``)."""
+    p, bs = v["params"], v["batch_stats"]
+    f1 = BasicEncoder().apply({"params": p["fnet_lidar"]}, 2 * depth - 1)
+    f2 = BasicEncoder().apply({"params": p["fnet_event"]}, 2 * events - 1)
+    ctx = BasicEncoder(256, "batch").apply({"params": p["cnet"], "batch_stats": bs["cnet"]},
+                                           2 * depth - 1)
+    pyr = build_pyramid(correlation_volume(f1, f2), 4)
+    c0 = coords_grid(1, H // 8, W // 8)
+    carry = (c0 if init is None else c0 + init, jnp.tanh(ctx[..., :128]))
+    step, flows = RefinementStep(), []
+    for _ in range(iters):
+        carry, (up, low) = step.apply({"params": p["update_block"]}, carry, pyr,
+                                      jax.nn.relu(ctx[..., 128:]), c0)
+        flows.append((up, low))
+    return flows
+
+
 def test_scan_equals_unrolled_loop(small):
     model, v = small
     depth, events = inputs()
     out = small_forward(v, depth, events)
     assert out.flow_up.shape == (3, 1, H, W, 2) and out.flow_low.shape == (1, H // 8, W // 8, 2)
-    # the same network, written as a python loop over separately applied parts
-    p, bs = v["params"], v["batch_stats"]
-    f1 = BasicEncoder().apply({"params": p["fnet_lidar"]}, 2 * depth - 1)
-    f2 = BasicEncoder().apply({"params": p["fnet_event"]}, 2 * events - 1)
-    ctx = BasicEncoder(256, "batch").apply({"params": p["cnet"], "batch_stats": bs["cnet"]},
-                                           2 * depth - 1)
-    pyr = build_pyramid(correlation_volume(f1, f2), 4)
-    c0 = coords_grid(1, H // 8, W // 8)
-    carry = (c0, jnp.tanh(ctx[..., :128]))
-    step = RefinementStep()
-    for i in range(3):
-        carry, (up, low) = step.apply({"params": p["update_block"]}, carry, pyr,
-                                      jax.nn.relu(ctx[..., 128:]), c0)
+    flows = unrolled(v, depth, events, 3)
+    for i, (up, _) in enumerate(flows):
         np.testing.assert_allclose(out.flow_up[i], up, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(out.flow_low, low, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(out.flow_low, flows[-1][1], rtol=1e-4, atol=1e-4)
     assert float(jnp.abs(out.flow_up).mean()) > 1e-3  # a real, non-zero flow
 
 
 def test_flow_init_is_where_the_iterations_start(small):
-    """``flow_init`` (1/8 grid px): the unrolled loop of the test above, started at c0 + init."""
+    """``flow_init`` (1/8 grid px): the unrolled loop started at c0 + init."""
     model, v = small
     depth, events = inputs(seed=1)
     rng = np.random.default_rng(2)
     init = jnp.asarray(rng.uniform(-1.5, 1.5, size=(1, H // 8, W // 8, 2)), jnp.float32)
     out = model.apply(v, depth, events, iters=2, flow_init=init)
-    p, bs = v["params"], v["batch_stats"]
-    f1 = BasicEncoder().apply({"params": p["fnet_lidar"]}, 2 * depth - 1)
-    f2 = BasicEncoder().apply({"params": p["fnet_event"]}, 2 * events - 1)
-    ctx = BasicEncoder(256, "batch").apply({"params": p["cnet"], "batch_stats": bs["cnet"]},
-                                           2 * depth - 1)
-    pyr = build_pyramid(correlation_volume(f1, f2), 4)
-    c0 = coords_grid(1, H // 8, W // 8)
-    carry = (c0 + init, jnp.tanh(ctx[..., :128]))
-    step = RefinementStep()
-    for i in range(2):
-        carry, (up, low) = step.apply({"params": p["update_block"]}, carry, pyr,
-                                      jax.nn.relu(ctx[..., 128:]), c0)
+    flows = unrolled(v, depth, events, 2, init)
+    for i, (up, _) in enumerate(flows):
         np.testing.assert_allclose(out.flow_up[i], up, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(out.flow_low, low, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(out.flow_low, flows[-1][1], rtol=1e-4, atol=1e-4)
     zero = model.apply(v, depth, events, iters=2, flow_init=jnp.zeros_like(init))
     np.testing.assert_array_equal(zero.flow_up, model.apply(v, depth, events, iters=2).flow_up)
     assert float(jnp.abs(zero.flow_low - out.flow_low).max()) > 0.1  # the start matters
