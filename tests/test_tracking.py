@@ -531,3 +531,17 @@ def test_prediction_holds_after_coast_s_while_lost(flight):
     np.testing.assert_allclose(moving.T_est[t <= 0.7 + 1e-6], held.T_est[t <= 0.7 + 1e-6], atol=1e-9)
     for result in (held, moving):
         assert len(result.losses) == 1 and result.losses[0]["recovered_s"] == pytest.approx(1.05)
+
+
+def test_a_flight_never_acquired_is_not_reported_as_never_lost():
+    from evloc_jax.tracking.report import format_summary
+
+    summary = {"sequence": "s", "camera": "left", "frames": 198, "t_first_s": 0.15,
+               "t_last_s": 10.0, "frames_per_second": 1.5, "accepted": 0, "rejected": 198,
+               "rejected_by_reason": {"residual": 198}, "losses": []}
+    lines = format_summary(summary).splitlines()
+    assert lines[1] == "accepted 0, rejected 198 (198 residual)"
+    assert lines[2] == "never acquired: still searching after all 198 windows"
+    tracked = format_summary({**summary, "accepted": 150, "rejected": 48,
+                              "rejected_by_reason": {"jump": 48}}).splitlines()
+    assert tracked[2] == "never lost"

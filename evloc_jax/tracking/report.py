@@ -97,6 +97,8 @@ def format_summary(summary: dict) -> str:
                                                 x["recovered_s"] is not None else "not recovered")
                  for x in s["losses"]]
         lines.append(f"lost {len(s['losses'])} time(s): " + "; ".join(parts))
+    elif s["accepted"] == 0:  # "lost" starts from a track: a flight never acquired has none
+        lines.append(f"never acquired: still searching after all {s['frames']} windows")
     else:
         lines.append("never lost")
     if "errors" in s:
