@@ -60,14 +60,14 @@ def simulate(data: Path, flights: dict, fast: bool = False) -> None:
     ``data.synthetic.splits`` defines them."""
     from evloc_jax.data.synthetic import simulate_sequence
 
-    for name, seed in flights.items():
+    for name in flights:
         full = flight_name(name, fast)
         if all((data / f"{full}{s}").exists() for s in ("_data.h5", "_pose_gt.h5", "_global.pcd")):
             continue
         scene = splits.scene(full)
         t0 = time.time()
         simulate_sequence(data, full, scene.config(), scene.seed)
-        print(f"simulated {full} (seed {seed}{', 2x speed' if fast else ''}) in "
+        print(f"simulated {full} (seed {scene.seed}{', 2x speed' if fast else ''}) in "
               f"{time.time() - t0:.0f} s", flush=True)
 
 

@@ -18,15 +18,7 @@ import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
-# One XLA compilation cache for the test session and the processes it starts (they inherit the
-# variable): many tests compile the same tiny training and evaluation steps, a resumed run
-# compiles its step again, and compiling, not running, is most of their time on a small CPU.
-# A fresh folder per session, so an entry never outlives the code that wrote it.
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="evloc-jax-test-xla-")
-    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
-
-import flax.linen as nn  # noqa: E402  (after the cache folder is set)
+import flax.linen as nn
 import h5py
 import jax
 import jax.numpy as jnp
@@ -36,6 +28,13 @@ import pytest
 from evloc_jax.config import config_from_dict
 from evloc_jax.data.pcd import write_pcd
 
+# One XLA compilation cache for a pytest run, here and in the processes the tests start (they
+# inherit the variable): many tests compile the same tiny training and evaluation steps, a
+# resumed run compiles its step again, and compiling, not running, is most of their time on a
+# small CPU. A fresh folder per run, so an entry never outlives the code that wrote it.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="evloc-jax-test-xla-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
