@@ -12,7 +12,7 @@ import os
 import numpy as np
 import pytest
 
-from conftest import MODEL, dense_oracle, make_T, random_checkpoint, rot_z, tiny_config, write_toml
+from conftest import MODEL, angle_deg, dense_oracle, make_T, random_checkpoint, rot_z, tiny_config, write_toml
 
 
 def screw(t, w=0.8, v=0.6):
@@ -265,6 +265,39 @@ def test_gate_decisions_on_constructed_cases():
     assert m == pytest.approx(0.5) and deg == pytest.approx(2.0)
 
 
+
+def test_probe_offset_ratio_and_gate_worked_by_hand():
+    from evloc_jax.tracking.config import TrackConfig
+    from evloc_jax.tracking.gate import gate, probe_offset, probe_ratio, probing
+
+    cfg = TrackConfig(probe_m=0.2, probe_deg=2.5, max_probe_ratio=0.5, search_max_probe_ratio=0.8)
+    D = probe_offset(cfg)
+    np.testing.assert_allclose(D[:3, 3], [0.2 / np.sqrt(3)] * 3, atol=1e-12)
+    np.testing.assert_allclose(D[:3, :3] @ D[:3, :3].T, np.eye(3), atol=1e-12)
+    assert angle_deg(D[:3, :3]) == pytest.approx(2.5)
+    axis = np.array([1.0, -1.0, 1.0]) / np.sqrt(3)
+    np.testing.assert_allclose(D[:3, :3] @ axis, axis, atol=1e-12)  # a turn about that axis
+    T = make_T(rot_z(np.radians(30.0)), [1.0, 2.0, 3.0])
+    # the estimate from the probe's start moved with it: ratio 1; the same estimate: ratio 0
+    assert probe_ratio(cfg, T, T @ D) == pytest.approx(1.0)
+    assert probe_ratio(cfg, T, T) == pytest.approx(0.0, abs=1e-6)
+    # half the move and no turn: |(0.5, 0)| / sqrt(2)
+    half = make_T(np.eye(3), [0.0, 0.1, 0.0])
+    assert probe_ratio(cfg, T, T @ half) == pytest.approx(0.5 / np.sqrt(2))
+    good = dict(status="ok", inliers=500, residual_px=1.0, jump_m=0.05, jump_deg=0.5)
+    assert gate(cfg, **good, searching=False, probe_ratio=0.3).accepted
+    d = gate(cfg, **good, searching=False, probe_ratio=0.6)
+    assert not d.accepted and d.kind == "probe" and d.reason == "probe ratio 0.60 > 0.5"
+    assert gate(cfg, **good, searching=True, probe_ratio=0.6).accepted  # the search's limit
+    assert gate(cfg, **good, searching=True, probe_ratio=0.9).reason == "probe ratio 0.90 > 0.8"
+    d = gate(cfg, **good, searching=False, probe_ratio=float("nan"))
+    assert d.kind == "probe" and "not localised" in d.reason
+    # without a finite limit the probe does not run, and nothing is tested
+    only_search = TrackConfig(search_max_probe_ratio=0.8)
+    assert not probing(only_search, False) and probing(only_search, True)
+    assert gate(only_search, **good, searching=False).accepted
+    assert gate(TrackConfig(), **good, searching=True).accepted
+
 def test_track_section_is_checked_with_one_line_errors():
     from evloc_jax.config import config_from_dict
     from evloc_jax.tracking.config import TrackConfig
@@ -280,6 +313,8 @@ def test_track_section_is_checked_with_one_line_errors():
                        ({"lost_after": 0}, "track.lost_after = 0 must be >= 1"),
                        ({"search_jump_m": 0.1}, "track.search_jump_m/_deg"),
                        ({"min_inliers": 2}, "track.min_inliers = 2 must be >= 4"),
+                       ({"probe_m": 0.0}, "track.probe_m = 0.0 must be > 0"),
+                       ({"max_probe_ratio": 0.0}, "track.max_probe_ratio = 0.0 must be > 0 (inf: no probe)"),
                        ({"speed": 1}, "unknown key track.speed")):
         with pytest.raises(ValueError, match=None) as err:
             config_from_dict({"track": bad}, "t.toml")
@@ -390,6 +425,33 @@ def test_oracle_flight_rejects_an_outlier_of_the_fit(flight):
     assert np.delete(f["accepted"], 12).all() and not result.losses
     assert np.max(f["t_err_cm"]) < 4.0 and np.max(f["r_err_deg"]) < 1.0
 
+
+
+def test_oracle_flight_with_the_probe_tells_an_estimator_that_does_not_correct(flight):
+    from evloc_jax.data.m3ed import M3EDSequence
+    from evloc_jax.tracking.tracker import track
+
+    root, name = flight
+    cfg = flight_config(min_inliers=20, max_probe_ratio=0.5, search_max_probe_ratio=0.5)
+    seq = M3EDSequence(root, name, window_us=cfg.data.window_us)
+    oracle = dense_oracle(cfg.data.max_depth)
+    start = (0.2, -0.15, 0.05, 0.04, -0.03, 0.05)
+    f = track(oracle, seq, cfg, init_perturbation=start, progress=False, log=lambda s: None).frames
+    # from both starts the oracle lands at the truth: the estimates agree
+    assert f["accepted"].all() and np.max(f["probe_ratio"]) < 0.2
+    assert np.max(f["t_err_cm"]) < 4.0
+
+    def blind(inputs):
+        # every start corrected by the prediction's own correction: the estimate moves with its start
+        P = inputs["perturbation"]
+        return oracle({**inputs, "perturbation": np.broadcast_to(P[:1], P.shape)})
+
+    f = track(blind, seq, cfg, init_perturbation=start, progress=False, log=lambda s: None).frames
+    # (never acquired: the prediction stays at the start while the camera flies on, and the last
+    # windows' corrections are too far for the search's jump limits too)
+    assert not f["accepted"].any() and f["reject"][0] == "probe"
+    assert set(f["reject"].tolist()) <= {"probe", "jump"}
+    assert np.min(f["probe_ratio"]) > 0.8 and np.max(f["probe_ratio"]) < 1.2
 
 def run_cli(args, capsys):
     from evloc_jax.cli import main

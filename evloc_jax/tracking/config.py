@@ -42,6 +42,17 @@ class TrackConfig:
     search_jump_m: float = 1.0
     search_jump_deg: float = 10.0
     search_max_residual_px: float = 6.0  # the residual limit while searching
+    # the probe: a window is localised a second time from the prediction moved by probe_m along
+    # (1, 1, 1) / sqrt(3) and turned by probe_deg about (1, -1, 1) / sqrt(3) (predicted camera
+    # frame); where the estimator corrects its start the two estimates agree. probe_ratio =
+    # |(move / probe_m, turn / probe_deg)| / sqrt(2) between them (0: they agree, 1: the second
+    # estimate moved with its start) is tested against max_probe_ratio while tracking and
+    # search_max_probe_ratio while searching; the probe runs only where its limit is finite
+    # (twice the work in those windows)
+    probe_m: float = 0.2
+    probe_deg: float = 2.5
+    max_probe_ratio: float = float("inf")  # validation (0.7 and 1.0: worse)
+    search_max_probe_ratio: float = float("inf")
     # after this many windows in a row without an accepted estimate the tracker is lost
     lost_after: int = 5  # validation
     # the wider search while searching: flow + PnP passes (method.md §10's extension) and RAFT
@@ -72,6 +83,9 @@ class TrackConfig:
         check(self.search_jump_m >= self.max_jump_m and self.search_jump_deg >= self.max_jump_deg,
               f"track.search_jump_m/_deg ({self.search_jump_m}, {self.search_jump_deg}) must be at "
               f"least track.max_jump_m/_deg ({self.max_jump_m}, {self.max_jump_deg})")
+        for name in ("probe_m", "probe_deg", "max_probe_ratio", "search_max_probe_ratio"):
+            check(getattr(self, name) > 0, f"track.{name} = {getattr(self, name)} must be > 0"
+                  + (" (inf: no probe)" if "ratio" in name else ""))
         check(self.lost_after >= 1, f"track.lost_after = {self.lost_after} must be >= 1 window")
         check(self.search_passes >= 1, f"track.search_passes = {self.search_passes} must be >= 1")
         check(self.search_iters >= 1, f"track.search_iters = {self.search_iters} must be >= 1")

@@ -5,7 +5,9 @@ An estimate is accepted when the window was localised (events, a map in view, Pn
 the window's flow matches at the estimate is at most ``max_residual_px`` (``search_max_residual_px``
 while searching), and the correction from
 the prediction (the camera's move and turn) is at most ``max_jump_m`` / ``max_jump_deg`` while
-tracking, ``search_jump_m`` / ``search_jump_deg`` while searching (the first window, or lost).
+tracking, ``search_jump_m`` / ``search_jump_deg`` while searching (the first window, or lost),
+and, where the probe runs (``max_probe_ratio`` / ``search_max_probe_ratio`` finite), the
+estimate from the probe's start agrees with it: ``probe_ratio`` at most that limit.
 A rejected window keeps the prediction. The thresholds are the ``[track]`` section.
 """
 
@@ -22,14 +24,16 @@ from evloc_jax.tracking.motion import rotation_deg
 class Decision(NamedTuple):
     accepted: bool
     reason: str  # "accepted", or the first test that failed, with its numbers
-    # "" when accepted, else "not localised: <why>", "inliers", "residual" or "jump" (and "fit":
+    # "" when accepted, else "not localised: <why>", "inliers", "residual", "jump" or "probe" (and "fit":
     # the tracker's rejection of an estimate that passed here but is an outlier of the motion fit)
     kind: str
 
 
 def gate(cfg, *, status: str, inliers: int, residual_px: float, jump_m: float, jump_deg: float,
-         searching: bool) -> Decision:
-    """The decision for one window; ``cfg`` is the ``[track]`` section (``TrackConfig``)."""
+         searching: bool, probe_ratio: float | None = None) -> Decision:
+    """The decision for one window; ``cfg`` is the ``[track]`` section (``TrackConfig``);
+    ``probe_ratio`` (``probe_ratio()``, NaN when the probe's window was not localised) is tested
+    where the probe runs (``probing``)."""
     if status != "ok":
         return Decision(False, status, f"not localised: {status.split(' (')[0]}")
     if inliers < cfg.min_inliers:
@@ -43,7 +47,42 @@ def gate(cfg, *, status: str, inliers: int, residual_px: float, jump_m: float, j
         return Decision(False, f"jump {100 * jump_m:.1f} cm > {100 * limit_m:g}", "jump")
     if not jump_deg <= limit_deg:
         return Decision(False, f"jump {jump_deg:.2f} deg > {limit_deg:g}", "jump")
+    limit = cfg.search_max_probe_ratio if searching else cfg.max_probe_ratio
+    if probing(cfg, searching) and not (probe_ratio is not None and probe_ratio <= limit):
+        return Decision(False, f"probe ratio {probe_ratio:.2f} > {limit:g}" if
+                        probe_ratio is not None and np.isfinite(probe_ratio) else
+                        "the probe's window was not localised", "probe")
     return Decision(True, "accepted", "")
+
+
+def probing(cfg, searching: bool) -> bool:
+    """Whether a window of this state (searching or tracking) is localised from the probe's
+    start too: where its limit is finite."""
+    return bool(np.isfinite(cfg.search_max_probe_ratio if searching else cfg.max_probe_ratio))
+
+
+def probe_offset(cfg) -> np.ndarray:
+    """The probe's start relative to the prediction (4, 4), predicted camera -> probe camera
+    pose: the camera moved by ``probe_m`` along (1, 1, 1) / sqrt(3) and turned by ``probe_deg``
+    about (1, -1, 1) / sqrt(3)."""
+    axis = np.array([1.0, -1.0, 1.0]) / np.sqrt(3.0)
+    a = np.radians(cfg.probe_deg)
+    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    D = np.eye(4)
+    D[:3, :3] = np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * K @ K
+    D[:3, 3] = cfg.probe_m * np.ones(3) / np.sqrt(3.0)
+    return D
+
+
+def probe_ratio(cfg, T_est: np.ndarray, T_probe_est: np.ndarray) -> float:
+    """How far the two estimates (camera -> map, 4 x 4) of a window, from the prediction and from
+    the probe's start, are apart, in the probe's size: ``|(d / probe_m, a / probe_deg)| /
+    sqrt(2)`` with d the distance of the camera positions (m) and a the angle between them (deg).
+    0: the estimator lands at the same pose from both starts; 1: it moved with its start."""
+    T_est, T_probe_est = np.asarray(T_est, np.float64), np.asarray(T_probe_est, np.float64)
+    d = float(np.linalg.norm(T_est[:3, 3] - T_probe_est[:3, 3]))
+    a = rotation_deg(T_est[:3, :3].T @ T_probe_est[:3, :3])
+    return float(np.hypot(d / cfg.probe_m, a / cfg.probe_deg) / np.sqrt(2.0))
 
 
 def jump(S: np.ndarray) -> tuple[float, float]:

@@ -18,6 +18,9 @@ the first whole window on), in time order:
    ``track.view_margin_px`` outside the image, goes into the one pipeline,
    ``pose.localize.localize_batch``, with the window's event frame (batch 1: the network
    compiles once);
+   Where the probe runs (``track.max_probe_ratio`` / ``search_max_probe_ratio`` finite), the
+   window is localised from the prediction and from the probe's start (``gate.probe_offset``)
+   in one batch of 2, and the agreement of the two estimates (``gate.probe_ratio``) is gated;
 3. the gate (``gate.gate``) passes the estimate or not; a passed estimate joins the fit, which is
    fitted again (the first one starts it), and is accepted unless the fit gives it no weight (an
    outlier of the fit: reason "fit"); the pose is the fit's at the window (held after
@@ -52,8 +55,8 @@ from evloc_jax.tracking import motion
 # per-window record fields, in the CSV's column order
 FIELDS = ("frame", "pose_index", "t_s", "state", "status", "accepted", "reason", "reject", "lost",
           "events", "map_points", "matches", "inliers", "residual_px", "jump_cm", "jump_deg",
-          "fit_weight", "fit_order", "t_err_cm", "r_err_deg", "pred_t_err_cm", "pred_r_err_deg", "est_t_err_cm",
-          "est_r_err_deg", "seconds")
+          "probe_ratio", "fit_weight", "fit_order", "t_err_cm", "r_err_deg", "pred_t_err_cm",
+          "pred_r_err_deg", "est_t_err_cm", "est_r_err_deg", "seconds")
 SEARCH, TRACK, LOST = "search", "track", "lost"
 
 
@@ -299,6 +302,7 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
             "give a camera -> map pose inside the map, looking at it (--init), or a smaller "
             "--init-perturbation")
     predict_search = predict if predict_search is None else predict_search
+    probe = gating.probe_offset(tc)
     search = dataclasses.replace(cfg.localize, passes=max(cfg.localize.passes, tc.search_passes))
     picks = set(np.unique(np.linspace(0, len(indices) - 1, tc.overlays).round().astype(int)).tolist()
                 if tc.overlays > 0 else [])
@@ -321,12 +325,19 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
             # initial pose
             T_pred = T0 if model is None else held_pose(model, fit_t, t_s, tc.coast_s)
             frame, n_events = frames(int(ts[i]))
-            points = in_view(local_map(T_pred), frames.intrinsics, h, w, tc.view_margin_px)
-            T_gt = None if gt is None else gt[i]
-            extra = {} if T_gt is None else {"perturbation": (np.linalg.inv(T_gt) @ T_pred)[None]}
             searching = state != TRACK
-            out = localize_batch(predict_search if searching else predict, frame[None], [points],
-                                 frames.intrinsics[None], options=search if searching else cfg.localize,
+            # the prediction, and where the probe runs the probe's start too: a batch of 1 or 2
+            probing = gating.probing(tc, searching)
+            starts = [T_pred] + ([T_pred @ probe] if probing else [])
+            maps = [in_view(local_map(T), frames.intrinsics, h, w, tc.view_margin_px) for T in starts]
+            points = maps[0]
+            T_gt = None if gt is None else gt[i]
+            extra = {} if T_gt is None else {"perturbation": np.stack([np.linalg.inv(T_gt) @ T
+                                                                       for T in starts])}
+            out = localize_batch(predict_search if searching else predict,
+                                 np.broadcast_to(frame, (len(starts), *frame.shape)), maps,
+                                 np.tile(frames.intrinsics, (len(starts), 1)),
+                                 options=search if searching else cfg.localize,
                                  edge=cfg.edge_align, max_depth=d.max_depth, kernel=d.occlusion_kernel,
                                  threshold=d.occlusion_threshold, extra=extra)
             S = out.S[0]
@@ -334,10 +345,13 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
             res = (gating.residual(out.flow[0], out.depth[0, ..., 0].astype(np.float64) * d.max_depth,
                                    frames.intrinsics, S) if ok else float("nan"))
             jump_m, jump_deg = gating.jump(S) if ok else (float("nan"), float("nan"))
+            T_est = T_pred @ np.linalg.inv(S)
+            ratio = float("nan")
+            if probing and ok and bool(out.success[1]):
+                ratio = gating.probe_ratio(tc, T_est, starts[1] @ np.linalg.inv(out.S[1]))
             decision = gating.gate(tc, status=out.status[0], inliers=int(out.inliers[0]),
                                    residual_px=res, jump_m=jump_m, jump_deg=jump_deg,
-                                   searching=searching)
-            T_est = T_pred @ np.linalg.inv(S)
+                                   searching=searching, probe_ratio=ratio)
             weight = float("nan")
             if decision.accepted:  # the estimate joins the fit
                 if model is None:  # the first acquisition starts the fit
@@ -382,7 +396,7 @@ def track(predict: Callable[[dict], np.ndarray], sequence, cfg, *, camera: str =
             values = (k, int(i), t_s, SEARCH if searching else TRACK,
                       out.status[0], decision.accepted, decision.reason, decision.kind, state == LOST, n_events,
                       len(points), int(out.matches[0]), int(out.inliers[0]), res, 100 * jump_m,
-                      jump_deg, weight, -1 if model is None else model.order, e_t, e_r, p_t, p_r, x_t, x_r,
+                      jump_deg, ratio, weight, -1 if model is None else model.order, e_t, e_r, p_t, p_r, x_t, x_r,
                       time.perf_counter() - t0)
             for name, v in zip(FIELDS, values):
                 rows[name].append(v)
