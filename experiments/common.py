@@ -112,7 +112,7 @@ def evaluate_sequences(cfg, model, variables, sequences, out: Path | None, overl
     from evloc_jax.evaluation import evaluate, report
     from evloc_jax.pose.localize import network_predictor
 
-    predict = network_predictor(model, variables, cfg.localize.iters)
+    predict = network_predictor(model, variables, cfg.localize.iters, cfg.localize.input_scale)
     results = {}
     for seq in sequences:
         c = dataclasses.replace(cfg, data=scene_data(cfg, seq, legacy=legacy))

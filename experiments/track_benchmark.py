@@ -234,8 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = resolve_config(a.ckpt, a.config, a.overrides)
     cfg = dataclasses.replace(cfg, track=dataclasses.replace(cfg.track, overlays=2))
     model, variables = load_model(a.ckpt, cfg)
-    predict = network_predictor(model, variables, cfg.localize.iters)
-    search = network_predictor(model, variables, cfg.track.search_iters)
+    predict = network_predictor(model, variables, cfg.localize.iters, cfg.localize.input_scale)
+    search = network_predictor(model, variables, cfg.track.search_iters, cfg.localize.input_scale)
     results = {"config": {"track": dataclasses.asdict(cfg.track), "localize":
                           dataclasses.asdict(cfg.localize), "overrides": a.overrides},
                "flights": {}}

@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     print(header)
     best: dict = {}
     for iters in a.iters:
-        predict = memoised(network_predictor(model, variables, iters))
+        predict = memoised(network_predictor(model, variables, iters, cfg.localize.input_scale))
         for passes, thr in [(n, t) for n in a.passes for t in a.thresholds]:
             c = dataclasses.replace(cfg, localize=dataclasses.replace(
                 cfg.localize, iters=iters, max_reproj_error=thr, passes=passes))

@@ -124,9 +124,9 @@ def run(args: argparse.Namespace) -> int:
     window_indices(sequence, cfg.data.window_us, t_start_s=args.t_start, t_end_s=args.t_end,
                    max_frames=args.max_frames)  # a bad selection fails before the model loads
     model, variables = load_model(args.ckpt, cfg)
-    predict = network_predictor(model, variables, cfg.localize.iters)
+    predict = network_predictor(model, variables, cfg.localize.iters, cfg.localize.input_scale)
     search = (predict if cfg.track.search_iters == cfg.localize.iters else
-              network_predictor(model, variables, cfg.track.search_iters))
+              network_predictor(model, variables, cfg.track.search_iters, cfg.localize.input_scale))
     result = track(predict, sequence, cfg, camera=args.camera, T_init=T_init,
                    init_perturbation=perturbation, t_start_s=args.t_start, t_end_s=args.t_end,
                    max_frames=args.max_frames, predict_search=search,

@@ -2,7 +2,8 @@
 
     from evloc_jax.evaluation import evaluate
     from evloc_jax.pose.localize import network_predictor
-    result = evaluate(cfg, network_predictor(model, variables, cfg.localize.iters), out_dir="results")
+    result = evaluate(cfg, network_predictor(model, variables, cfg.localize.iters,
+                                           cfg.localize.input_scale), out_dir="results")
     print(result.table)
 
 The split (``split``: "test", or "val" for choices made on validation) is read in order through

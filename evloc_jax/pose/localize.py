@@ -1,7 +1,7 @@
 """Localise event windows in a map: the method's one pipeline (docs/method.md §4, §8, §10).
 
     options = LocalizeOptions(iters=12, edge_align=True)
-    predict = network_predictor(model, variables, options.iters)
+    predict = network_predictor(model, variables, options.iters, options.input_scale)
     result = localize_batch(predict, event_frames, maps, intrinsics, options=options)
     result.S[i]        # (4, 4): initial camera -> true camera (method.md §5)
 
@@ -55,9 +55,13 @@ class LocalizeOptions:
     max_reproj_error: float = PnPOptions.max_reproj_error
     passes: int = 1
     edge_align: bool = False
+    # the network runs on the inputs pooled input_scale x input_scale and its flow is upsampled
+    # (pose/input_scale.py): a network trained on a camera with that many times fewer pixels per
+    # degree, at its own scale
+    input_scale: int = 1
 
     def __post_init__(self):
-        for name in ("iters", "passes"):
+        for name in ("iters", "passes", "input_scale"):
             if getattr(self, name) < 1:
                 raise ValueError(f"localize.{name} = {getattr(self, name)} must be >= 1")
         if not self.max_reproj_error > 0:
@@ -94,26 +98,36 @@ class Localization(NamedTuple):
 _last_flow = jax.jit(last_flow, static_argnames=("model", "iters"))
 
 
-def network_predictor(model, variables, iters: int) -> FlowPredictor:
+def network_predictor(model, variables, iters: int, input_scale: int = 1) -> FlowPredictor:
     """``predict(inputs) -> (B, H, W, 2)`` float32 px: the flow of the last of ``iters`` RAFT
     iterations from ``inputs["depth"]`` (B, H, W, 1) and ``inputs["events"]`` (B, H, W, C), both
-    in [0, 1]; jitted once per (model, iters, shapes). A module that cannot be hashed runs
-    eagerly. ``model.apply(variables, depth, events, iters=, train=False)`` must return an object
-    with ``flow_up`` (iters, B, H, W, 2), as ``EventDepthRAFT`` does."""
-    iters = int(iters)
+    in [0, 1]; jitted once per (model, iters, shapes). With ``input_scale`` k > 1
+    (``localize.input_scale``) the network sees both pooled k x k and its flow is upsampled
+    (``pose.input_scale``). A module that cannot be hashed runs eagerly.
+    ``model.apply(variables, depth, events, iters=, train=False)`` must return an object with
+    ``flow_up`` (iters, B, H, W, 2), as ``EventDepthRAFT`` does."""
+    from evloc_jax.pose.input_scale import pool_depth, pool_events, upsample_flow
+
+    iters, k = int(iters), int(input_scale)
     if iters < 1:
         raise ValueError(f"iters must be >= 1, got {iters}")
+    if k < 1:
+        raise ValueError(f"input_scale must be >= 1, got {input_scale}")
 
     def predict(inputs: dict) -> np.ndarray:
-        depth = jnp.asarray(inputs["depth"], jnp.float32)
-        events = jnp.asarray(inputs["events"], jnp.float32)
+        depth, events = inputs["depth"], inputs["events"]
+        if k > 1:
+            depth, events = pool_depth(np.asarray(depth), k), pool_events(np.asarray(events), k)
+        depth = jnp.asarray(depth, jnp.float32)
+        events = jnp.asarray(events, jnp.float32)
         try:
             hash(model)
         except TypeError:
             flow = last_flow(model, variables, depth, events, iters)
         else:
             flow = _last_flow(model, variables, depth, events, iters)
-        return np.asarray(flow)
+        flow = np.asarray(flow)
+        return upsample_flow(flow, k).astype(np.float32) if k > 1 else flow
 
     return predict
 
@@ -277,7 +291,7 @@ def localize(event_frame, points_init, intrinsics, model, variables, *,
     if frame.ndim != 3:
         raise ValueError(f"event_frame must be (H, W, C), got shape {frame.shape}")
     intr = np.asarray(intrinsics, np.float64).reshape(1, -1)
-    out = localize_batch(network_predictor(model, variables, options.iters), frame[None],
+    out = localize_batch(network_predictor(model, variables, options.iters, options.input_scale), frame[None],
                          [points_init], intr, options=options, edge=edge, max_depth=max_depth,
                          kernel=kernel, threshold=threshold)
     info = {"success": bool(out.success[0]), "status": out.status[0],

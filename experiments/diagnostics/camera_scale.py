@@ -25,28 +25,8 @@ import argparse
 
 import numpy as np
 
+from evloc_jax.pose.input_scale import pool_depth, pool_events, upsample_flow
 from experiments.common import ROOT
-
-
-def pool_depth(depth: np.ndarray) -> np.ndarray:
-    """(B, H, W, 1) depth input (0 = no point) -> (B, H/2, W/2, 1): per 2 x 2 block the smallest
-    non-zero value (the nearest surface), 0 where the block has no point."""
-    b, h, w, c = depth.shape
-    blocks = depth.reshape(b, h // 2, 2, w // 2, 2, c)
-    nearest = np.where(blocks > 0, blocks, np.inf).min(axis=(2, 4))
-    return np.where(np.isfinite(nearest), nearest, 0.0).astype(depth.dtype)
-
-
-def pool_events(events: np.ndarray) -> np.ndarray:
-    """(B, H, W, C) time-surface frame -> (B, H/2, W/2, C): per 2 x 2 block the largest value
-    (the newest event)."""
-    b, h, w, c = events.shape
-    return events.reshape(b, h // 2, 2, w // 2, 2, c).max(axis=(2, 4))
-
-
-def upsample_flow(flow_half: np.ndarray) -> np.ndarray:
-    """(B, h, w, 2) px of the pooled image -> (B, 2h, 2w, 2) px of the full image (nearest, x 2)."""
-    return 2.0 * np.repeat(np.repeat(flow_half, 2, axis=1), 2, axis=2)
 
 
 def grid_init(flow_half: np.ndarray) -> np.ndarray:

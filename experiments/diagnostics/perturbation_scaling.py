@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     split = validation_split(cfg)
     params = np.asarray(SampleSource(cfg.data, "val").perturbations, np.float64)
     model, variables = load_model(a.ckpt, cfg)
-    base = network_predictor(model, variables, a.iters)
+    base = network_predictor(model, variables, a.iters, cfg.localize.input_scale)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     name = cfg.data.val_sequence or "val_share"

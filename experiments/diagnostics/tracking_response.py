@@ -61,7 +61,7 @@ def main(argv=None) -> int:
         p.error(f"--flights: validation flights only ({', '.join(VALIDATION)})")
     cfg = resolve_config(a.ckpt, None, a.overrides)
     model, variables = load_model(a.ckpt, cfg)
-    predict = network_predictor(model, variables, cfg.localize.iters)
+    predict = network_predictor(model, variables, cfg.localize.iters, cfg.localize.input_scale)
     d = cfg.data
     offsets = np.array([o for _, o in OFFSETS], np.float64)
     S_off = []
