@@ -24,8 +24,9 @@ from evloc_jax.tracking.motion import rotation_deg
 class Decision(NamedTuple):
     accepted: bool
     reason: str  # "accepted", or the first test that failed, with its numbers
-    # "" when accepted, else "not localised: <why>", "inliers", "residual", "jump" or "probe" (and "fit":
-    # the tracker's rejection of an estimate that passed here but is an outlier of the motion fit)
+    # "" when accepted, else "not localised: <why>", "inliers", "residual", "jump" or "probe"
+    # (and "fit": the tracker's rejection of an estimate that passed here but is an outlier of
+    # the motion fit)
     kind: str
 
 

@@ -17,10 +17,10 @@ the first whole window on), in time order:
    ``data.local_map_x/_y`` in the predicted LiDAR frame), less the points more than
    ``track.view_margin_px`` outside the image, goes into the one pipeline,
    ``pose.localize.localize_batch``, with the window's event frame (batch 1: the network
-   compiles once);
-   Where the probe runs (``track.max_probe_ratio`` / ``search_max_probe_ratio`` finite), the
-   window is localised from the prediction and from the probe's start (``gate.probe_offset``)
-   in one batch of 2, and the agreement of the two estimates (``gate.probe_ratio``) is gated;
+   compiles once); where the probe runs (``track.max_probe_ratio`` / ``search_max_probe_ratio``
+   finite) the window is localised from the prediction and from the probe's start
+   (``gate.probe_offset``) in one batch of 2 (a second compilation), and the agreement of the
+   two estimates (``gate.probe_ratio``) is gated;
 3. the gate (``gate.gate``) passes the estimate or not; a passed estimate joins the fit, which is
    fitted again (the first one starts it), and is accepted unless the fit gives it no weight (an
    outlier of the fit: reason "fit"); the pose is the fit's at the window (held after
