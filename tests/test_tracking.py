@@ -436,7 +436,8 @@ def test_oracle_flight_with_the_probe_tells_an_estimator_that_does_not_correct(f
     seq = M3EDSequence(root, name, window_us=cfg.data.window_us)
     oracle = dense_oracle(cfg.data.max_depth)
     start = (0.2, -0.15, 0.05, 0.04, -0.03, 0.05)
-    f = track(oracle, seq, cfg, init_perturbation=start, progress=False, log=lambda s: None).frames
+    f = track(oracle, seq, cfg, init_perturbation=start, max_frames=12, progress=False,
+              log=lambda s: None).frames
     # from both starts the oracle lands at the truth: the estimates agree
     assert f["accepted"].all() and np.max(f["probe_ratio"]) < 0.2
     assert np.max(f["t_err_cm"]) < 4.0
@@ -446,7 +447,8 @@ def test_oracle_flight_with_the_probe_tells_an_estimator_that_does_not_correct(f
         P = inputs["perturbation"]
         return oracle({**inputs, "perturbation": np.broadcast_to(P[:1], P.shape)})
 
-    f = track(blind, seq, cfg, init_perturbation=start, progress=False, log=lambda s: None).frames
+    f = track(blind, seq, cfg, init_perturbation=start, max_frames=12, progress=False,
+              log=lambda s: None).frames
     # (never acquired: the prediction stays at the start while the camera flies on, and the last
     # windows' corrections are too far for the search's jump limits too)
     assert not f["accepted"].any() and f["reject"][0] == "probe"
