@@ -39,4 +39,3 @@ def test_a_flight_with_its_three_files_is_kept(tmp_path, monkeypatch):
         (tmp_path / f"{first}{suffix}").write_bytes(b"")
     track_benchmark.simulate(tmp_path, track_benchmark.VALIDATION)
     assert calls == [n for n in track_benchmark.VALIDATION if n != first]
-

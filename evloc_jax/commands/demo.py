@@ -111,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(cfg, data=data)
     model, variables, source = load_model_info(ckpt, cfg)
     iters = cfg.localize.iters
-    result = evaluate(cfg, network_predictor(model, variables, iters, cfg.localize.input_scale), out_dir=out,
+    predict = network_predictor(model, variables, iters, cfg.localize.input_scale)
+    result = evaluate(cfg, predict, out_dir=out,
                       overlays=args.overlays, progress=not args.no_progress,
                       title=f"evloc demo: simulated held-out sequence (seed {args.seed}), {ckpt.name}, "
                             f"{iters} iterations")

@@ -46,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     model, variables, source = load_model_info(args.ckpt, cfg)
     sequence = cfg.data.test_sequence if args.split == "test" else (cfg.data.val_sequence
                                                                     or "validation share")
-    result = evaluate(cfg, network_predictor(model, variables, cfg.localize.iters, cfg.localize.input_scale),
+    predict = network_predictor(model, variables, cfg.localize.iters, cfg.localize.input_scale)
+    result = evaluate(cfg, predict,
                       split=args.split, metric=args.metric, limit=args.limit, out_dir=out,
                       overlays=args.overlays, progress=not args.no_progress,
                       title=f"{args.split}: {sequence}, weights {source}, "

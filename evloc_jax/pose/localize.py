@@ -117,7 +117,7 @@ def network_predictor(model, variables, iters: int, input_scale: int = 1) -> Flo
     def predict(inputs: dict) -> np.ndarray:
         depth, events = inputs["depth"], inputs["events"]
         if k > 1:
-            depth, events = pool_depth(np.asarray(depth), k), pool_events(np.asarray(events), k)
+            depth, events = pool_depth(depth, k), pool_events(events, k)
         depth = jnp.asarray(depth, jnp.float32)
         events = jnp.asarray(events, jnp.float32)
         try:
@@ -291,7 +291,8 @@ def localize(event_frame, points_init, intrinsics, model, variables, *,
     if frame.ndim != 3:
         raise ValueError(f"event_frame must be (H, W, C), got shape {frame.shape}")
     intr = np.asarray(intrinsics, np.float64).reshape(1, -1)
-    out = localize_batch(network_predictor(model, variables, options.iters, options.input_scale), frame[None],
+    predict = network_predictor(model, variables, options.iters, options.input_scale)
+    out = localize_batch(predict, frame[None],
                          [points_init], intr, options=options, edge=edge, max_depth=max_depth,
                          kernel=kernel, threshold=threshold)
     info = {"success": bool(out.success[0]), "status": out.status[0],

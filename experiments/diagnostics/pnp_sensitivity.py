@@ -118,7 +118,8 @@ def main(argv=None) -> int:
                                                                 max_reproj_error=a.threshold))
     split = validation_split(cfg)
     model, variables = load_model(a.ckpt, cfg)
-    net = memoised(network_predictor(model, variables, cfg.localize.iters, cfg.localize.input_scale))  # the model rows
+    # the model rows
+    net = memoised(network_predictor(model, variables, cfg.localize.iters, cfg.localize.input_scale))
     sums = np.zeros(3)  # EPE, k, EPE after the scale k (sums over samples)
     count = [0]
     fits = []  # (target, model) parallax_fit coefficients per sample
